@@ -1,0 +1,283 @@
+"""StampBatch: the stacked image cutouts that flow through every step.
+
+Batches, not single stamps, travel through Dask so engines and estimators vectorise
+over objects. A StampBatch is validated once on construction: structural problems
+(shapes, dtypes) raise :class:`StampError`; per-object problems (NaN pixels, zero
+weights, a bad PSF, a centre outside the stamp) are recorded in ``input_flags`` so the
+object still gets its (flagged) catalog row. ``strict=True`` turns those into errors
+that name the bad objects.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+
+from mcalflow.measure import flags as F
+
+DEFAULT_PIXEL_SCALE = 0.263  # arcsec / pixel (DECam)
+
+
+class StampError(ValueError):
+    """Bad stamp input; carries the offending value and what was allowed."""
+
+    def __init__(self, msg: str, value=None, allowed=None):
+        self.value = value
+        self.allowed = allowed
+        full = msg
+        if value is not None:
+            full += f" (got {value!r}"
+            full += f"; allowed {allowed!r})" if allowed is not None else ")"
+        super().__init__(full)
+
+
+@dataclass(frozen=True, eq=False)
+class StampBatch:
+    """A batch of N image cutouts with their weights, PSFs and local WCS.
+
+    Attributes
+    ----------
+    image, weight : ndarray (N, ny, nx) float64
+        Pixel values and inverse-variance weights.
+    psf : ndarray (N, py, px) float64
+        PSF images (pixel response included), normalised to unit sum.
+    jacobian : ndarray (N, 2, 2) float64
+        ``[[dudrow, dudcol], [dvdrow, dvdcol]]`` in arcsec / pixel.
+    row0, col0 : ndarray (N,)
+        Object centre in zero-based pixel coordinates of the stamp.
+    psf_row0, psf_col0 : ndarray (N,)
+        PSF centre in its stamp.
+    bmask : ndarray (N, ny, nx) int32 or None
+        Non-zero marks bad pixels (replaced before metacal).
+    noise : ndarray (N, ny, nx) float64 or None
+        A noise realisation per object (MEDS ``noise_cutouts``) used by fixnoise.
+    ids : ndarray (N,) int64
+    ra, dec : ndarray (N,) float64 or None
+    patch : ndarray (N,) int64 or None
+        Jackknife patch / group index.
+    input_flags : ndarray (N,) int64
+        Bits from :mod:`mcalflow.measure.flags` found during validation.
+    """
+
+    image: np.ndarray
+    weight: np.ndarray
+    psf: np.ndarray
+    jacobian: np.ndarray
+    row0: np.ndarray
+    col0: np.ndarray
+    psf_row0: np.ndarray
+    psf_col0: np.ndarray
+    ids: np.ndarray
+    bmask: np.ndarray | None = None
+    noise: np.ndarray | None = None
+    ra: np.ndarray | None = None
+    dec: np.ndarray | None = None
+    patch: np.ndarray | None = None
+    input_flags: np.ndarray = field(default=None)  # type: ignore[assignment]
+
+    # ------------------------------------------------------------------ build
+    @classmethod
+    def from_arrays(
+        cls,
+        image,
+        weight,
+        psf,
+        jacobian=None,
+        row0=None,
+        col0=None,
+        psf_row0=None,
+        psf_col0=None,
+        bmask=None,
+        ids=None,
+        noise=None,
+        ra=None,
+        dec=None,
+        patch=None,
+        strict: bool = False,
+    ) -> StampBatch:
+        """Validate and stack arrays into a StampBatch.
+
+        Parameters
+        ----------
+        image, weight : array_like (N, ny, nx)
+            Images and inverse-variance weight maps.
+        psf : array_like (N, py, px) or (py, px)
+            PSF images; a single 2-D PSF is broadcast to all objects. Each is
+            normalised to unit sum (objects with a non-positive sum are flagged).
+        jacobian : array_like (N, 2, 2) or (2, 2), optional
+            ``[[dudrow, dudcol], [dvdrow, dvdcol]]`` in arcsec/pixel; default
+            0.263 on the diagonal.
+        row0, col0, psf_row0, psf_col0 : array_like (N,), optional
+            Centres in zero-based pixels; default ``(n - 1) / 2``.
+        bmask : array_like (N, ny, nx) of int, optional
+            Non-zero marks bad pixels.
+        ids : array_like (N,) of int, optional
+            Object ids (default ``0..N-1``); they seed fixnoise, so keep them unique.
+        noise : array_like (N, ny, nx), optional
+            Noise realisation per object for fixnoise.
+        ra, dec : array_like (N,), optional
+            Sky position in degrees.
+        patch : array_like (N,) of int, optional
+            Jackknife patch or group index.
+        strict : bool
+            Raise on per-object problems instead of flagging them.
+
+        Returns
+        -------
+        StampBatch
+
+        Raises
+        ------
+        StampError
+            For wrong shapes, dtypes or (with ``strict``) bad objects.
+        """
+        image = _as_float_stack(image, "image")
+        n, ny, nx = image.shape
+        weight = _as_float_stack(weight, "weight", shape=image.shape)
+        psf = np.asarray(psf)
+        if psf.ndim == 2:
+            psf = np.broadcast_to(psf, (n,) + psf.shape)
+        psf = _as_float_stack(psf, "psf", nobj=n)
+        _, py, px = psf.shape
+
+        if jacobian is None:
+            jacobian = np.diag([DEFAULT_PIXEL_SCALE, DEFAULT_PIXEL_SCALE])
+        jacobian = np.asarray(jacobian, dtype=np.float64)
+        if jacobian.shape == (2, 2):
+            jacobian = np.broadcast_to(jacobian, (n, 2, 2))
+        if jacobian.shape != (n, 2, 2):
+            raise StampError("jacobian must have shape (N, 2, 2)", jacobian.shape, (n, 2, 2))
+        jacobian = np.ascontiguousarray(jacobian)
+
+        row0 = _vector(row0, n, (ny - 1) / 2.0, "row0")
+        col0 = _vector(col0, n, (nx - 1) / 2.0, "col0")
+        psf_row0 = _vector(psf_row0, n, (py - 1) / 2.0, "psf_row0")
+        psf_col0 = _vector(psf_col0, n, (px - 1) / 2.0, "psf_col0")
+
+        if ids is None:
+            ids = np.arange(n, dtype=np.int64)
+        ids = np.asarray(ids)
+        if ids.shape != (n,) or not np.issubdtype(ids.dtype, np.integer):
+            raise StampError("ids must be N integers", (ids.shape, str(ids.dtype)), (n,))
+        ids = ids.astype(np.int64)
+
+        if bmask is not None:
+            bmask = np.asarray(bmask)
+            if bmask.shape != image.shape:
+                raise StampError("bmask shape must match image", bmask.shape, image.shape)
+            if not np.issubdtype(bmask.dtype, np.integer) and bmask.dtype != bool:
+                raise StampError("bmask must be integer", str(bmask.dtype), "int")
+            bmask = np.ascontiguousarray(bmask, dtype=np.int32)
+        if noise is not None:
+            noise = _as_float_stack(noise, "noise", shape=image.shape)
+        ra = None if ra is None else _vector(ra, n, 0.0, "ra")
+        dec = None if dec is None else _vector(dec, n, 0.0, "dec")
+        if patch is not None:
+            patch = np.asarray(patch, dtype=np.int64).reshape(-1)
+            if patch.shape != (n,):
+                raise StampError("patch must have N entries", patch.shape, (n,))
+
+        flags = np.zeros(n, dtype=np.int64)
+        weight = weight.copy()
+        bad_w = ~np.isfinite(weight) | (weight < 0)
+        flags[bad_w.any(axis=(1, 2))] |= F.BAD_WEIGHT
+        weight[bad_w] = 0.0
+        good = weight > 0
+        bad_pix = ~np.isfinite(image) & good
+        flags[bad_pix.any(axis=(1, 2))] |= F.BAD_IMAGE
+        flags[~good.any(axis=(1, 2))] |= F.NO_GOOD_PIXELS
+        finite_img = np.where(np.isfinite(image), image, 0.0)
+        empty = ~np.any((finite_img != 0) & good, axis=(1, 2))
+        flags[empty & good.any(axis=(1, 2))] |= F.EMPTY_IMAGE
+        if noise is not None:
+            flags[~np.isfinite(noise).all(axis=(1, 2))] |= F.BAD_NOISE
+
+        psf_ok = np.isfinite(psf).all(axis=(1, 2))
+        psf_sum = np.where(psf_ok, np.nansum(np.where(np.isfinite(psf), psf, 0), axis=(1, 2)), 0)
+        psf_ok &= psf_sum > 0
+        flags[~psf_ok] |= F.BAD_PSF
+        psf = np.where(psf_ok[:, None, None], psf / np.where(psf_ok, psf_sum, 1.0)[:, None, None], 0)
+
+        outside = (row0 < -0.5) | (row0 > ny - 0.5) | (col0 < -0.5) | (col0 > nx - 0.5)
+        outside |= ~np.isfinite(row0) | ~np.isfinite(col0)
+        outside |= (psf_row0 < -0.5) | (psf_row0 > py - 0.5)
+        outside |= (psf_col0 < -0.5) | (psf_col0 > px - 0.5)
+        flags[outside] |= F.CEN_OUTSIDE
+        if not np.all(np.isfinite(jacobian)) or np.any(np.linalg.det(jacobian) == 0):
+            raise StampError("jacobian must be finite and non-singular")
+
+        batch = cls(
+            image=image, weight=weight, psf=np.ascontiguousarray(psf), jacobian=jacobian,
+            row0=row0, col0=col0, psf_row0=psf_row0, psf_col0=psf_col0, ids=ids,
+            bmask=bmask, noise=noise, ra=ra, dec=dec, patch=patch, input_flags=flags,
+        )
+        if strict and flags.any():
+            raise StampError("bad objects in batch: " + batch.problems())
+        return batch
+
+    # ------------------------------------------------------------- accessors
+    def __len__(self) -> int:
+        return self.image.shape[0]
+
+    @property
+    def stamp_shape(self) -> tuple[int, int]:
+        """(ny, nx) of the image stamps."""
+        return self.image.shape[1:]
+
+    def problems(self) -> str:
+        """Human-readable list of flagged objects: ``"id 3: BAD_IMAGE; id 7: BAD_PSF"``."""
+        bad = np.flatnonzero(self.input_flags)
+        return "; ".join(f"id {self.ids[i]}: {F.flagstr(self.input_flags[i])}" for i in bad)
+
+    def subset(self, index) -> StampBatch:
+        """A new batch with the objects selected by ``index`` (slice, mask or indices)."""
+        kw = {}
+        for name in self.__dataclass_fields__:
+            value = getattr(self, name)
+            kw[name] = None if value is None else np.ascontiguousarray(value[index])
+        return StampBatch(**kw)
+
+    def with_arrays(self, **arrays) -> StampBatch:
+        """A copy with some arrays replaced (no re-validation)."""
+        return replace(self, **arrays)
+
+    @staticmethod
+    def concat(batches: list[StampBatch]) -> StampBatch:
+        """Stack batches with identical stamp shapes into one."""
+        kw = {}
+        for name in StampBatch.__dataclass_fields__:
+            values = [getattr(b, name) for b in batches]
+            if any(v is None for v in values):
+                if not all(v is None for v in values):
+                    raise StampError(f"cannot concatenate batches with and without {name}")
+                kw[name] = None
+            else:
+                kw[name] = np.concatenate(values)
+        return StampBatch(**kw)
+
+
+def _as_float_stack(arr, name: str, shape=None, nobj=None) -> np.ndarray:
+    arr = np.asarray(arr)
+    if arr.ndim != 3:
+        raise StampError(f"{name} must be a 3-d stack (N, ny, nx)", arr.shape)
+    if not (np.issubdtype(arr.dtype, np.floating) or np.issubdtype(arr.dtype, np.integer)):
+        raise StampError(f"{name} must be numeric", str(arr.dtype), "float")
+    if shape is not None and arr.shape != tuple(shape):
+        raise StampError(f"{name} shape must match image", arr.shape, tuple(shape))
+    if nobj is not None and arr.shape[0] != nobj:
+        raise StampError(f"{name} must have one entry per object", arr.shape[0], nobj)
+    if min(arr.shape[1:]) < 4:
+        raise StampError(f"{name} stamps are too small", arr.shape[1:], ">= 4x4")
+    return np.ascontiguousarray(arr, dtype=np.float64)
+
+
+def _vector(value, n: int, default: float, name: str) -> np.ndarray:
+    if value is None:
+        return np.full(n, default, dtype=np.float64)
+    value = np.asarray(value, dtype=np.float64)
+    if value.ndim == 0:
+        return np.full(n, float(value))
+    if value.shape != (n,):
+        raise StampError(f"{name} must have N entries", value.shape, (n,))
+    return value.copy()
