@@ -1,0 +1,27 @@
+"""mcalflow: weak-lensing shear measurement by metacalibration, at catalog scale.
+
+The public API is small: :class:`StampBatch` holds cutouts, :class:`MetacalConfig`
+holds the knobs, :func:`measure_batch` turns one into a catalog table. Names are
+imported lazily so ``import mcalflow.stats`` does not pull in GalSim and numba.
+"""
+
+from __future__ import annotations
+
+import importlib
+
+__all__ = ["StampBatch", "StampError", "MetacalConfig", "measure_batch", "TYPES"]
+__version__ = "0.1.0"
+
+_WHERE = {
+    "StampBatch": "mcalflow.stamps",
+    "StampError": "mcalflow.stamps",
+    "MetacalConfig": "mcalflow.config",
+    "TYPES": "mcalflow.config",
+    "measure_batch": "mcalflow.batch",
+}
+
+
+def __getattr__(name: str):
+    if name in _WHERE:
+        return getattr(importlib.import_module(_WHERE[name]), name)
+    raise AttributeError(f"module 'mcalflow' has no attribute {name!r}")

@@ -1,0 +1,107 @@
+"""The GalSim reference engine: InterpolatedImage, deconvolve, shear, reconvolve.
+
+Per object: the image and the PSF become ``InterpolatedImage`` profiles with a
+Lanczos-15 x interpolant (accurate to well below 1e-4 for well-sampled data), the PSF
+is deconvolved, the result sheared about the object centre, reconvolved by the kernel
+and drawn with ``method="no_pixel"`` (the PSF image already contains the pixel). This
+engine is slow and simple on purpose: the fast engine is checked against it.
+"""
+
+from __future__ import annotations
+
+import galsim
+import numpy as np
+
+from mcalflow.config import TYPE_SHEARS
+from mcalflow.metacal.fixnoise import NOISE_PSF_ROTATION_DEG
+from mcalflow.metacal.kernels import X_INTERPOLANT, Kernels, galsim_kernel
+from mcalflow.metacal.wcs import center_offset, galsim_wcs
+
+GSPARAMS = galsim.GSParams(maxk_threshold=1e-4, folding_threshold=1e-3)
+
+
+def metacal_galsim(
+    image: np.ndarray,
+    psf: np.ndarray,
+    jacobian: np.ndarray,
+    row0: np.ndarray,
+    col0: np.ndarray,
+    psf_row0: np.ndarray,
+    psf_col0: np.ndarray,
+    kernels: Kernels,
+    types: tuple[str, ...],
+    step: float,
+    noise: np.ndarray | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Metacal images of a batch with GalSim.
+
+    Parameters
+    ----------
+    image : ndarray (N, ny, nx)
+        Images with masked pixels already replaced.
+    psf : ndarray (N, py, px)
+        Unit-sum PSF images.
+    jacobian : ndarray (N, 2, 2)
+    row0, col0, psf_row0, psf_col0 : ndarray (N,)
+        Object and PSF centres; shears are applied about the object centre.
+    kernels : Kernels
+    types : tuple of str
+        Metacal types to make.
+    step : float
+        Shear step.
+    noise : ndarray (N, ny, nx), optional
+        fixnoise field; when given its (rotated) metacal image is added.
+
+    Returns
+    -------
+    images : ndarray (ntypes, N, ny, nx)
+    ok : ndarray (N,) bool
+        False where GalSim raised for that object (its images are zero).
+    """
+    n, ny, nx = image.shape
+    out = np.zeros((len(types), n, ny, nx))
+    ok = np.ones(n, dtype=bool)
+    for i in range(n):
+        try:
+            out[:, i] = _one(image[i], psf[i], jacobian[i], row0[i], col0[i], psf_row0[i],
+                             psf_col0[i], kernels, i, types, step,
+                             None if noise is None else noise[i])
+        except (galsim.GalSimError, ValueError, RuntimeError, ZeroDivisionError):
+            ok[i] = False
+    return out, ok
+
+
+def _one(image, psf, jac, row0, col0, psf_row0, psf_col0, kernels, i, types, step, noise):
+    wcs = galsim_wcs(jac)
+    offset = center_offset(image.shape, row0, col0)
+    psf_ii = galsim.InterpolatedImage(
+        galsim.Image(psf, wcs=wcs), x_interpolant=X_INTERPOLANT, gsparams=GSPARAMS,
+        offset=center_offset(psf.shape, psf_row0, psf_col0),
+    )
+    kernel = galsim_kernel(kernels, i, jac).withGSParams(GSPARAMS)
+    result = np.empty((len(types),) + image.shape)
+    gal = _deconvolved(image, wcs, offset, psf_ii)
+    paths = [(gal, 1.0)]
+    if noise is not None:
+        noise_psf = psf_ii.rotate(NOISE_PSF_ROTATION_DEG * galsim.degrees)
+        paths.append((_deconvolved(noise, wcs, offset, noise_psf), -1.0))
+    canvas = galsim.Image(image.shape[1], image.shape[0], wcs=wcs)
+    for j, t in enumerate(types):
+        s1, s2 = TYPE_SHEARS[t]
+        total = np.zeros(image.shape)
+        for obj, sign in paths:
+            sheared = obj.shear(g1=sign * s1 * step, g2=sign * s2 * step) if t != "noshear" else obj
+            galsim.Convolve(sheared, kernel, gsparams=GSPARAMS).drawImage(
+                image=canvas, method="no_pixel", offset=offset
+            )
+            total += canvas.array
+        result[j] = total
+    return result
+
+
+def _deconvolved(arr, wcs, offset, psf_ii) -> galsim.GSObject:
+    """The image as a profile centred on the object, with the PSF divided out."""
+    ii = galsim.InterpolatedImage(
+        galsim.Image(arr, wcs=wcs), x_interpolant=X_INTERPOLANT, offset=offset, gsparams=GSPARAMS
+    )
+    return galsim.Convolve(ii, galsim.Deconvolve(psf_ii), gsparams=GSPARAMS)
