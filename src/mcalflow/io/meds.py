@@ -14,6 +14,7 @@ import fitsio
 import numpy as np
 
 from mcalflow.io import meds_layout as L
+from mcalflow.io.assemble import batch_from_stored
 from mcalflow.io.errors import MEDSError
 from mcalflow.io.protocol import check_range, input_stem
 from mcalflow.stamps import DEFAULT_PIXEL_SCALE, StampBatch
@@ -140,13 +141,12 @@ class MEDSFile:
         prow0 = np.where(ok, col("psf_cutout_row")[:, c] + preader.offset[:, 0], (pmax[0] - 1) / 2)
         pcol0 = np.where(ok, col("psf_cutout_col")[:, c] + preader.offset[:, 1], (pmax[1] - 1) / 2)
 
-        batch = StampBatch.from_arrays(
+        return batch_from_stored(
             image, weight, psf, jacobian=jac, row0=row0, col0=col0, psf_row0=prow0,
             psf_col0=pcol0, bmask=bmask, ids=np.asarray(od["id"], dtype=np.int64), noise=noise,
             ra=od["ra"] if "ra" in cols else None, dec=od["dec"] if "dec" in cols else None,
             patch=od["patch"] if "patch" in cols else None,
         )
-        return _keep_normalised_psf(batch, psf)
 
 
 class _StampReader:
@@ -180,19 +180,6 @@ class _StampReader:
             oy, ox = self.offset[i]
             out[i, oy : oy + ny, ox : ox + nx] = pix.reshape(ny, nx)
         return out
-
-
-def _keep_normalised_psf(batch: StampBatch, raw: np.ndarray) -> StampBatch:
-    """Keep file PSF pixels that are already unit-normalised.
-
-    StampBatch divides every PSF by its sum; for a PSF written by mcalflow the sum is 1
-    to rounding and the division would flip last bits, breaking exact round trips.
-    """
-    s = raw.sum(axis=(1, 2))
-    keep = np.isfinite(s) & (np.abs(s - 1.0) < 1e-12) & np.all(np.isfinite(raw), axis=(1, 2))
-    if not keep.any():
-        return batch
-    return batch.with_arrays(psf=np.where(keep[:, None, None], raw, batch.psf))
 
 
 def _validate(path: str) -> tuple[int, set[str], set[str]]:
