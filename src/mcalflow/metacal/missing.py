@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from mcalflow.measure import admom, render_gauss
+from mcalflow.measure import fit_gauss, render_gauss
 from mcalflow.measure import flags as F
 
 
@@ -23,7 +23,7 @@ def replace_masked(
     col0: np.ndarray,
     symmetrize: bool = False,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Fill masked pixels with the best-fit Gaussian model.
+    """Fill masked pixels with the maximum-likelihood Gaussian model.
 
     Parameters
     ----------
@@ -59,7 +59,10 @@ def replace_masked(
         return image, weight, mfrac, flags
 
     sub_w = np.where(mask[todo], 0.0, weight[todo])
-    res = admom(image[todo], sub_w, jacobian[todo], row0[todo], col0[todo])
+    # a maximum-likelihood fit, not adaptive moments: the adaptive weight is biased
+    # by the missing pixels, while the ML Gaussian is exact for a Gaussian object
+    zero = np.zeros(len(todo))
+    res = fit_gauss(image[todo], sub_w, jacobian[todo], row0[todo], col0[todo], zero, zero, zero)
     model = render_gauss(image.shape[1:], jacobian[todo], res["row"], res["col"],
                          res["Irr"], res["Irc"], res["Icc"], res["flux"])
     for k, i in enumerate(todo):

@@ -1,0 +1,62 @@
+"""fixnoise: halved weights, the added noise's variance, determinism, data-supplied fields."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from mcalflow.config import MetacalConfig
+from mcalflow.metacal import get_metacal
+from simple_sims import noise_batch
+
+SIGMA = 0.3
+
+
+def test_weights_are_halved():
+    batch = noise_batch(4, SIGMA)
+    mcal = get_metacal(batch, MetacalConfig(fixnoise=True))
+    np.testing.assert_array_equal(mcal.weight, 0.5 * batch.weight)
+    plain = get_metacal(batch, MetacalConfig(fixnoise=False))
+    np.testing.assert_array_equal(plain.weight, batch.weight)
+
+
+def test_added_noise_has_the_image_variance():
+    """On pure noise, the fixnoise term has the variance of the metacal'd image noise."""
+    batch = noise_batch(24, SIGMA)
+    for t in ("noshear", "1p"):
+        with_fix = get_metacal(batch, MetacalConfig(fixnoise=True, seed=11)).image(t)
+        without = get_metacal(batch, MetacalConfig(fixnoise=False)).image(t)
+        inner = (slice(None), slice(8, -8), slice(8, -8))  # away from the zero-padded edges
+        v_img = without[inner].var()
+        v_added = (with_fix - without)[inner].var()
+        assert abs(v_added / v_img - 1) < 0.05, (t, v_added, v_img)
+        # and the total is twice the image's: the reason the weight is halved
+        assert abs(with_fix[inner].var() / v_img - 2) < 0.1
+
+
+def test_same_seed_bitwise_identical_and_seed_matters():
+    batch = noise_batch(3, SIGMA)
+    a = get_metacal(batch, MetacalConfig(seed=5)).images
+    b = get_metacal(batch, MetacalConfig(seed=5)).images
+    c = get_metacal(batch, MetacalConfig(seed=6)).images
+    assert np.array_equal(a, b)
+    assert not np.allclose(a, c)
+
+
+def test_noise_independent_of_batching():
+    """The field is seeded by (seed, id): an object's images do not depend on its batch."""
+    batch = noise_batch(6, SIGMA)
+    whole = get_metacal(batch, MetacalConfig(seed=2)).images
+    part = get_metacal(batch.subset(slice(3, 6)), MetacalConfig(seed=2)).images
+    assert np.array_equal(whole[:, 3:6], part)
+
+
+def test_data_noise_field_is_used_and_negation_negates_the_correction():
+    rng = np.random.default_rng(1)
+    field = rng.normal(0, SIGMA, (3, 48, 48))
+    base = noise_batch(3, SIGMA, noise=field)
+    neg = noise_batch(3, SIGMA, noise=-field)
+    off = get_metacal(base, MetacalConfig(fixnoise=False)).images
+    plus = get_metacal(base, MetacalConfig(fixnoise=True)).images - off
+    minus = get_metacal(neg, MetacalConfig(fixnoise=True)).images - off
+    np.testing.assert_allclose(plus, -minus, atol=1e-12 * np.abs(plus).max())
+    assert np.abs(plus).max() > 0.1 * SIGMA
