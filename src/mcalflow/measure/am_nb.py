@@ -1,0 +1,208 @@
+"""Numba kernel for adaptive moments (Bernstein & Jarvis 2002, section 3.1).
+
+The weight is a Gaussian of covariance M and centre mu. Each iteration measures the
+weighted centroid and covariance ``Cw`` of the image about the weight centre, moves
+mu to the centroid and sets ``M <- 2 Cw``. For a Gaussian image of covariance C the
+weighted covariance is ``(C^-1 + M^-1)^-1``, so the fixed point is ``M = C`` (in
+general the fixed point is the adaptive-moment size of the object).
+"""
+
+from __future__ import annotations
+
+import math
+
+from numba import njit
+
+from mcalflow.measure import flags as F
+from mcalflow.measure.model_nb import (
+    col_range,
+    finalize,
+    flux_s2n_one,
+    pixel_metric,
+    row_range,
+    world_to_pixel,
+)
+from mcalflow.measure.result import (
+    I_COL,
+    I_E1,
+    I_E2,
+    I_FLUX,
+    I_ICC,
+    I_IRC,
+    I_IRR,
+    I_ROW,
+    I_S2N,
+    I_T,
+)
+
+# |e| this close to 1 means a degenerate (line-like) weight: flag LOW_DET
+MIN_ONE_MINUS_E2 = 1e-10
+
+
+@njit(cache=True, nogil=True)
+def _weighted_sums(image, weight, jac, rc, cc, Muu, Muv, Mvv):
+    """Gaussian-weighted sums ``S, Su, Sv, Suu, Suv, Svv`` about the weight centre."""
+    ny, nx = image.shape
+    Q00, Q01, Q11, ok = pixel_metric(jac, Muu, Muv, Mvv)
+    S = Su = Sv = Suu = Suv = Svv = 0.0
+    if not ok:
+        return S, Su, Sv, Suu, Suv, Svv
+    j00, j01, j10, j11 = jac[0, 0], jac[0, 1], jac[1, 0], jac[1, 1]
+    h = math.exp(-Q11)
+    r_lo, r_hi = row_range(Q00, Q01, Q11, rc, ny)
+    for r in range(r_lo, r_hi + 1):
+        dr = r - rc
+        c_lo, c_hi = col_range(Q00, Q01, Q11, dr, cc, nx)
+        if c_hi < c_lo:
+            continue
+        # exp(-chi2/2) along the row by recurrence (chi2 is quadratic in dc): two
+        # multiplies per pixel instead of an exp; relative drift ~1e-14 over a row
+        dc = c_lo - cc
+        f = math.exp(-0.5 * (Q00 * dr * dr + 2.0 * Q01 * dr * dc + Q11 * dc * dc))
+        g = math.exp(-0.5 * (Q11 * (2.0 * dc + 1.0) + 2.0 * Q01 * dr))
+        u = j00 * dr + j01 * dc
+        v = j10 * dr + j11 * dc
+        for c in range(c_lo, c_hi + 1):
+            if weight[r, c] > 0.0:
+                k = image[r, c] * f
+                S += k
+                Su += k * u
+                Sv += k * v
+                Suu += k * u * u
+                Suv += k * u * v
+                Svv += k * v * v
+            f *= g
+            g *= h
+            u += j01
+            v += j11
+    return S, Su, Sv, Suu, Suv, Svv
+
+
+@njit(cache=True, nogil=True)
+def admom_one(
+    image, weight, jac, row0, col0, T_guess, maxiter, tol, max_shift, accelerate, res
+):
+    """Adaptive moments of one object; fills ``res`` (VALUE_KEYS order), returns flags."""
+    ny, nx = image.shape
+    res[I_ROW] = row0
+    res[I_COL] = col0
+    has_good = False
+    for r in range(ny):
+        for c in range(nx):
+            if weight[r, c] > 0.0:
+                has_good = True
+                break
+        if has_good:
+            break
+    if not has_good:
+        return finalize(F.NO_GOOD_PIXELS, res, F.FIT_FAILED)
+
+    uc = 0.0  # weight centre, world offset from (row0, col0)
+    vc = 0.0
+    Muu = 0.5 * T_guess
+    Mvv = 0.5 * T_guess
+    Muv = 0.0
+    flag = F.MAXIT
+    prev_change = math.inf
+    for _ in range(maxiter):
+        dr0, dc0 = world_to_pixel(jac, uc, vc)
+        rc = row0 + dr0
+        cc = col0 + dc0
+        S, Su, Sv, Suu, Suv, Svv = _weighted_sums(image, weight, jac, rc, cc, Muu, Muv, Mvv)
+        if not S > 0.0:
+            flag = F.NONPOS_FLUX
+            break
+        mu = Su / S
+        mv = Sv / S
+        # covariance about the centroid; at the fixed point mu = 0 anyway
+        Cuu = Suu / S - mu * mu
+        Cuv = Suv / S - mu * mv
+        Cvv = Svv / S - mv * mv
+        nMuu = 2.0 * Cuu
+        nMuv = 2.0 * Cuv
+        nMvv = 2.0 * Cvv
+        step_u = mu
+        step_v = mv
+        if accelerate:
+            # Newton-like step with the same fixed point: M^-1 <- Cw^-1 - M^-1 is exact in
+            # one step for a Gaussian (Cw^-1 = C^-1 + M^-1), whereas M <- 2 Cw only halves
+            # the error. Taken only when it keeps M positive definite and moderate.
+            dw = Cuu * Cvv - Cuv * Cuv
+            dm = Muu * Mvv - Muv * Muv
+            if dw > 0.0 and dm > 0.0:
+                Auu = Cvv / dw - Mvv / dm
+                Avv = Cuu / dw - Muu / dm
+                Auv = -Cuv / dw + Muv / dm
+                da = Auu * Avv - Auv * Auv
+                if da > 0.0 and Auu > 0.0:
+                    aMuu = Avv / da
+                    aMvv = Auu / da
+                    aMuv = -Auv / da
+                    ratio = (aMuu + aMvv) / (nMuu + nMvv)
+                    if 0.25 < ratio < 4.0:
+                        # centroid: for a Gaussian, mu = Cw C^-1 delta -> delta = (1 + C M^-1) mu
+                        pu = (Mvv * mu - Muv * mv) / dm
+                        pv = (-Muv * mu + Muu * mv) / dm
+                        step_u = mu + aMuu * pu + aMuv * pv
+                        step_v = mv + aMuv * pu + aMvv * pv
+                        nMuu, nMuv, nMvv = aMuu, aMuv, aMvv
+        T_new = nMuu + nMvv
+        if not T_new > 0.0:
+            flag = F.NONPOS_SIZE
+            break
+        det = nMuu * nMvv - nMuv * nMuv
+        if not det > MIN_ONE_MINUS_E2 * 0.25 * T_new * T_new:
+            flag = F.LOW_DET
+            break
+        T_old = Muu + Mvv
+        de1 = (nMuu - nMvv) / T_new - (Muu - Mvv) / T_old
+        de2 = 2.0 * nMuv / T_new - 2.0 * Muv / T_old
+        dT = (T_new - T_old) / T_new
+        Muu, Muv, Mvv = nMuu, nMuv, nMvv
+        uc += step_u
+        vc += step_v
+        res[I_ROW] = row0 + world_to_pixel(jac, uc, vc)[0]
+        res[I_COL] = col0 + world_to_pixel(jac, uc, vc)[1]
+        if (
+            uc * uc + vc * vc > max_shift * max_shift
+            or not (-0.5 <= res[I_ROW] <= ny - 0.5)
+            or not (-0.5 <= res[I_COL] <= nx - 0.5)
+        ):
+            flag = F.CEN_SHIFT
+            break
+        shift2 = (mu * mu + mv * mv) / T_new
+        change = max(abs(de1), abs(de2), abs(dT), math.sqrt(shift2))
+        if change > prev_change:
+            # not contracting (noise, far from Gaussian): fall back to the plain,
+            # more stable iteration for the rest of this object
+            accelerate = False
+        prev_change = change
+        if abs(de1) < tol and abs(de2) < tol and abs(dT) < tol and shift2 < tol * tol:
+            flag = 0
+            break
+
+    if flag == 0:
+        T = Muu + Mvv
+        res[I_T] = T
+        res[I_E1] = (Muu - Mvv) / T
+        res[I_E2] = 2.0 * Muv / T
+        res[I_IRR] = Mvv
+        res[I_IRC] = Muv
+        res[I_ICC] = Muu
+        flux, s2n = flux_s2n_one(image, weight, jac, res[I_ROW], res[I_COL], Muu, Muv, Mvv)
+        res[I_FLUX] = flux
+        res[I_S2N] = s2n
+    return finalize(flag, res, F.FIT_FAILED)
+
+
+@njit(cache=True, nogil=True)
+def admom_batch(
+    image, weight, jac, row0, col0, T_guess, maxiter, tol, max_shift, accelerate, flags, out
+):
+    """Run :func:`admom_one` on every object of a batch (outputs filled in place)."""
+    for i in range(image.shape[0]):
+        flags[i] = admom_one(
+            image[i], weight[i], jac[i], row0[i], col0[i], T_guess[i], maxiter, tol,
+            max_shift[i], accelerate, out[i],
+        )
+

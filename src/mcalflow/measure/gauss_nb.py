@@ -1,0 +1,354 @@
+"""Numba kernel: maximum-likelihood elliptical Gaussian convolved with a Gaussian kernel.
+
+Parameters ``p = (u0, v0, g1, g2, T, F)``: centre as a world offset (arcsec) from
+(row0, col0), reduced shear, ``T`` of the pre-kernel Gaussian and its total flux. The
+galaxy covariance is ``C = T/2 [[1 + e1, e2], [e2, 1 - e1]]`` in (u, v) with the
+distortion ``e = 2 g / (1 + |g|^2)``; the model is a Gaussian of covariance C + K
+sampled at pixel centres. Levenberg-Marquardt on ``chi2 = sum w (I - m)^2`` plus prior
+residuals (weak, for stability only):
+
+- ``g_i / SIGMA_G`` for i = 1, 2 (a Gaussian prior on each shear component);
+- ``(T - 0) / (T_FLOOR_FRAC * T_k)`` when T < 0 (a one-sided soft floor; T may still
+  go negative as long as C + K is positive definite, and is then flagged);
+
+where T_k is the kernel T (or the adaptive-moment T when there is no kernel).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+from mcalflow.measure import flags as F
+from mcalflow.measure.am_nb import admom_one
+from mcalflow.measure.model_nb import (
+    CHI2_MAX,
+    any_good,
+    finalize,
+    flux_s2n_one,
+    world_to_pixel,
+)
+from mcalflow.measure.result import (
+    I_COL,
+    I_E1,
+    I_E2,
+    I_FLUX,
+    I_ICC,
+    I_IRC,
+    I_IRR,
+    I_ROW,
+    I_S2N,
+    I_T,
+)
+
+SIGMA_G = 0.5
+T_FLOOR_FRAC = 0.1
+MAX_G = 0.999  # |g| must stay below this (the shape derivative vanishes at |g| = 1)
+NPAR = 6
+LAMBDA0 = 1e-3
+LAMBDA_MAX = 1e12
+
+
+@njit(cache=True, nogil=True)
+def _cov(g1, g2, T, d):
+    """Galaxy covariance (Cuu, Cuv, Cvv); d[k] = (dCuu, dCuv, dCvv)/dp for g1, g2, T."""
+    den = 1.0 + g1 * g1 + g2 * g2
+    e1 = 2.0 * g1 / den
+    e2 = 2.0 * g2 / den
+    den2 = den * den
+    de1_dg1 = 2.0 * (1.0 - g1 * g1 + g2 * g2) / den2
+    de1_dg2 = -4.0 * g1 * g2 / den2
+    de2_dg1 = de1_dg2
+    de2_dg2 = 2.0 * (1.0 + g1 * g1 - g2 * g2) / den2
+    h = 0.5 * T
+    d[0, 0] = h * de1_dg1
+    d[0, 1] = h * de2_dg1
+    d[0, 2] = -h * de1_dg1
+    d[1, 0] = h * de1_dg2
+    d[1, 1] = h * de2_dg2
+    d[1, 2] = -h * de1_dg2
+    d[2, 0] = 0.5 * (1.0 + e1)
+    d[2, 1] = 0.5 * e2
+    d[2, 2] = 0.5 * (1.0 - e1)
+    return h * (1.0 + e1), h * e2, h * (1.0 - e1)
+
+
+@njit(cache=True, nogil=True)
+def _valid(p, Ku, Kuv, Kv, d):
+    """Total covariance (Tuu, Tuv, Tvv) and whether p is inside the allowed domain."""
+    g2sum = p[2] * p[2] + p[3] * p[3]
+    Cuu, Cuv, Cvv = _cov(p[2], p[3], p[4], d)
+    Tuu = Cuu + Ku
+    Tuv = Cuv + Kuv
+    Tvv = Cvv + Kv
+    ok = (
+        g2sum < MAX_G * MAX_G
+        and Tuu > 0.0
+        and Tuu * Tvv - Tuv * Tuv > 0.0
+        and math.isfinite(p[0] + p[1] + p[4] + p[5])
+    )
+    return Tuu, Tuv, Tvv, ok
+
+
+@njit(cache=True, nogil=True)
+def _chi2(image, weight, jac, row0, col0, p, Ku, Kuv, Kv, sig_T, want, H, b, d):
+    """chi2 (data + priors) at p; with ``want`` also fill H = J^T J and b = J^T r."""
+    Tuu, Tuv, Tvv, ok = _valid(p, Ku, Kuv, Kv, d)
+    if not ok:
+        return math.inf
+    det = Tuu * Tvv - Tuv * Tuv
+    Puu = Tvv / det
+    Pvv = Tuu / det
+    Puv = -Tuv / det
+    detj = abs(jac[0, 0] * jac[1, 1] - jac[0, 1] * jac[1, 0])
+    norm = detj / (2.0 * math.pi * math.sqrt(det))
+    flux = p[5]
+    if want:
+        H[:, :] = 0.0
+        b[:] = 0.0
+    grad = np.empty(NPAR)
+    j00, j01, j10, j11 = jac[0, 0], jac[0, 1], jac[1, 0], jac[1, 1]
+    ny, nx = image.shape
+    chi2 = 0.0
+    for r in range(ny):
+        dr = r - row0
+        for c in range(nx):
+            w = weight[r, c]
+            if w <= 0.0:
+                continue
+            dc = c - col0
+            du = j00 * dr + j01 * dc - p[0]
+            dv = j10 * dr + j11 * dc - p[1]
+            au = Puu * du + Puv * dv
+            av = Puv * du + Pvv * dv
+            q = du * au + dv * av
+            if q >= CHI2_MAX:
+                chi2 += w * image[r, c] * image[r, c]
+                continue
+            m1 = norm * math.exp(-0.5 * q)
+            m = flux * m1
+            resid = image[r, c] - m
+            chi2 += w * resid * resid
+            if want:
+                # d log m / d(Cuu, Cuv, Cvv) of the total covariance
+                Lu = 0.5 * (au * au - Puu)
+                Luv = au * av - Puv
+                Lv = 0.5 * (av * av - Pvv)
+                grad[0] = m * au
+                grad[1] = m * av
+                for k in range(3):
+                    grad[2 + k] = m * (d[k, 0] * Lu + d[k, 1] * Luv + d[k, 2] * Lv)
+                grad[5] = m1
+                for i in range(NPAR):
+                    wg = w * grad[i]
+                    b[i] += wg * resid
+                    for j in range(i, NPAR):
+                        H[i, j] += wg * grad[j]
+    # priors as extra residuals r = -(x / sigma), dr/dx = 1 / sigma
+    ig2 = 1.0 / (SIGMA_G * SIGMA_G)
+    chi2 += (p[2] * p[2] + p[3] * p[3]) * ig2
+    floor = p[4] < 0.0
+    if floor:
+        chi2 += (p[4] / sig_T) ** 2
+    if want:
+        H[2, 2] += ig2
+        H[3, 3] += ig2
+        b[2] -= p[2] * ig2
+        b[3] -= p[3] * ig2
+        if floor:
+            H[4, 4] += 1.0 / (sig_T * sig_T)
+            b[4] -= p[4] / (sig_T * sig_T)
+        for i in range(NPAR):
+            for j in range(i):
+                H[i, j] = H[j, i]
+    return chi2
+
+
+@njit(cache=True, nogil=True)
+def _solve(A, b, x):
+    """Solve A x = b (small dense, partial pivoting); False if singular."""
+    n = b.shape[0]
+    M = A.copy()
+    y = b.copy()
+    for k in range(n):
+        piv = k
+        big = abs(M[k, k])
+        for i in range(k + 1, n):
+            if abs(M[i, k]) > big:
+                big = abs(M[i, k])
+                piv = i
+        if not big > 0.0 or not math.isfinite(big):
+            return False
+        if piv != k:
+            for j in range(n):
+                M[k, j], M[piv, j] = M[piv, j], M[k, j]
+            y[k], y[piv] = y[piv], y[k]
+        for i in range(k + 1, n):
+            f = M[i, k] / M[k, k]
+            for j in range(k, n):
+                M[i, j] -= f * M[k, j]
+            y[i] -= f * y[k]
+    for i in range(n - 1, -1, -1):
+        s = y[i]
+        for j in range(i + 1, n):
+            s -= M[i, j] * x[j]
+        x[i] = s / M[i, i]
+    for i in range(n):
+        if not math.isfinite(x[i]):
+            return False
+    return True
+
+
+@njit(cache=True, nogil=True)
+def _small_step(dp, p, Tk, tol):
+    """True if every parameter step is below tol on its natural scale."""
+    Ttot = abs(p[4]) + Tk
+    sig = math.sqrt(0.5 * Ttot)
+    return (
+        abs(dp[0]) <= tol * sig
+        and abs(dp[1]) <= tol * sig
+        and abs(dp[2]) <= tol
+        and abs(dp[3]) <= tol
+        and abs(dp[4]) <= tol * Ttot
+        and abs(dp[5]) <= tol * abs(p[5])
+    )
+
+
+@njit(cache=True, nogil=True)
+def _initial(image, weight, jac, row0, col0, Ku, Kuv, Kv, p):
+    """Starting point from adaptive moments (galaxy cov = am cov - kernel, clipped)."""
+    detj = abs(jac[0, 0] * jac[1, 1] - jac[0, 1] * jac[1, 0])
+    Tk = Ku + Kv
+    am = np.full(10, np.nan)
+    aflag = admom_one(image, weight, jac, row0, col0, Tk + 8.0 * detj, 200, 1e-6,
+                      5.0 * math.sqrt(detj), True, am)
+    p[:] = 0.0
+    if aflag != 0:
+        p[4] = Tk if Tk > 0.0 else 8.0 * detj
+        return 0.0
+    dr = am[I_ROW] - row0
+    dc = am[I_COL] - col0
+    p[0] = jac[0, 0] * dr + jac[0, 1] * dc
+    p[1] = jac[1, 0] * dr + jac[1, 1] * dc
+    Cuu = am[I_ICC] - Ku
+    Cuv = am[I_IRC] - Kuv
+    Cvv = am[I_IRR] - Kv
+    T = Cuu + Cvv
+    T_am = am[I_T]
+    if T > 0.0 and Cuu * Cvv - Cuv * Cuv > 0.0:
+        e1 = (Cuu - Cvv) / T
+        e2 = 2.0 * Cuv / T
+    else:
+        # object not larger than the kernel in some direction: keep the am shape
+        T = max(T, 0.1 * (Tk if Tk > 0.0 else T_am))
+        e1 = am[I_E1]
+        e2 = am[I_E2]
+    emag = math.sqrt(e1 * e1 + e2 * e2)
+    if emag > 0.0:
+        gmag = min(emag / (1.0 + math.sqrt(max(1.0 - emag * emag, 0.0))), 0.9)
+        p[2] = e1 / emag * gmag
+        p[3] = e2 / emag * gmag
+    p[4] = T
+    return T_am
+
+
+@njit(cache=True, nogil=True)
+def gauss_one(image, weight, jac, row0, col0, Ku, Kuv, Kv, guess, maxiter, tol, res):
+    """Fit one object; fills ``res`` (VALUE_KEYS order) and returns the flags."""
+    res[I_ROW] = row0
+    res[I_COL] = col0
+    if not any_good(weight):
+        return finalize(F.NO_GOOD_PIXELS, res, F.FIT_FAILED)
+    if not (Ku >= 0.0 and Kv >= 0.0 and Ku * Kv - Kuv * Kuv >= 0.0):
+        return finalize(F.FIT_FAILED, res, F.FIT_FAILED)
+    Tk = Ku + Kv
+    d = np.empty((3, 3))
+    p = np.zeros(NPAR)
+    T_am = 0.0
+    if math.isfinite(guess[0]):
+        dr = guess[0] - row0
+        dc = guess[1] - col0
+        p[0] = jac[0, 0] * dr + jac[0, 1] * dc
+        p[1] = jac[1, 0] * dr + jac[1, 1] * dc
+        p[2:5] = guess[2:5]
+        p[5] = guess[5]
+    else:
+        T_am = _initial(image, weight, jac, row0, col0, Ku, Kuv, Kv, p)
+    Tuu, Tuv, Tvv, ok = _valid(p, Ku, Kuv, Kv, d)
+    if not ok:
+        return finalize(F.FIT_FAILED, res, F.FIT_FAILED)
+    dr, dc = world_to_pixel(jac, p[0], p[1])
+    if not math.isfinite(guess[0]) or not guess[5] > 0.0:
+        p[5] = flux_s2n_one(image, weight, jac, row0 + dr, col0 + dc, Tuu, Tuv, Tvv)[0]
+    if not p[5] > 0.0:
+        return finalize(F.NONPOS_FLUX, res, F.FIT_FAILED)
+    T_scale = Tk if Tk > 0.0 else max(T_am, abs(p[4]))
+    sig_T = T_FLOOR_FRAC * T_scale
+
+    H = np.zeros((NPAR, NPAR))
+    b = np.zeros(NPAR)
+    A = np.zeros((NPAR, NPAR))
+    dp = np.zeros(NPAR)
+    trial = np.zeros(NPAR)
+    lam = LAMBDA0
+    flag = F.MAXIT
+    for _ in range(maxiter):
+        chi2 = _chi2(image, weight, jac, row0, col0, p, Ku, Kuv, Kv, sig_T, True, H, b, d)
+        # convergence test on the undamped Gauss-Newton step: near the optimum chi2
+        # changes are below rounding, so step sizes (not chi2) decide
+        if _solve(H, b, dp) and _small_step(dp, p, Tk, tol):
+            trial[:] = p + dp
+            if _valid(trial, Ku, Kuv, Kv, d)[3]:
+                p[:] = trial
+            flag = 0
+            break
+        accepted = False
+        while lam < LAMBDA_MAX:
+            A[:, :] = H
+            for i in range(NPAR):
+                A[i, i] += lam * max(H[i, i], 1e-12)
+            if _solve(A, b, dp):
+                trial[:] = p + dp
+                c2 = _chi2(image, weight, jac, row0, col0, trial, Ku, Kuv, Kv, sig_T,
+                           False, H, b, d)
+                if c2 <= chi2:
+                    accepted = True
+                    lam = max(0.1 * lam, 1e-10)
+                    p[:] = trial
+                    break
+            lam *= 10.0
+        if not accepted:
+            flag = F.FIT_FAILED
+            break
+
+    dr, dc = world_to_pixel(jac, p[0], p[1])
+    res[I_ROW] = row0 + dr
+    res[I_COL] = col0 + dc
+    if flag == 0:
+        if not p[4] > 0.0:
+            flag = F.NONPOS_SIZE
+        if not p[5] > 0.0:
+            flag |= F.NONPOS_FLUX
+    if flag == 0:
+        Cuu, Cuv, Cvv = _cov(p[2], p[3], p[4], d)
+        res[I_E1] = p[2]
+        res[I_E2] = p[3]
+        res[I_T] = p[4]
+        res[I_IRR] = Cvv
+        res[I_IRC] = Cuv
+        res[I_ICC] = Cuu
+        flux, s2n = flux_s2n_one(image, weight, jac, res[I_ROW], res[I_COL],
+                                 Cuu + Ku, Cuv + Kuv, Cvv + Kv)
+        res[I_FLUX] = flux
+        res[I_S2N] = s2n
+    return finalize(flag, res, F.FIT_FAILED)
+
+
+@njit(cache=True, nogil=True)
+def gauss_batch(image, weight, jac, row0, col0, Ku, Kuv, Kv, guess, maxiter, tol, flags, out):
+    """Run :func:`gauss_one` on every object (outputs filled in place)."""
+    for i in range(image.shape[0]):
+        flags[i] = gauss_one(image[i], weight[i], jac[i], row0[i], col0[i], Ku[i], Kuv[i],
+                             Kv[i], guess[i], maxiter, tol, out[i])
