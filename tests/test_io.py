@@ -87,10 +87,9 @@ def test_plain_fitsio_reader_gets_back_pixels_geometry_and_psf(meds_path, batch)
             box = od["box_size"][i]
             sr = np.ravel(od["start_row"][i])[0]
             cut = slice(sr, sr + box * box)
-            np.testing.assert_array_equal(f["image_cutouts"][cut].reshape(box, box), batch.image[i])
-            np.testing.assert_array_equal(f["weight_cutouts"][cut].reshape(box, box), batch.weight[i])
-            np.testing.assert_array_equal(f["noise_cutouts"][cut].reshape(box, box), batch.noise[i])
-            np.testing.assert_array_equal(f["bmask_cutouts"][cut].reshape(box, box), batch.bmask[i])
+            for ext, want in (("image_cutouts", batch.image), ("weight_cutouts", batch.weight),
+                              ("noise_cutouts", batch.noise), ("bmask_cutouts", batch.bmask)):
+                np.testing.assert_array_equal(f[ext][cut].reshape(box, box), want[i], err_msg=ext)
             py = np.ravel(od["psf_row_size"][i])[0]
             px = np.ravel(od["psf_col_size"][i])[0]
             ps = np.ravel(od["psf_start_row"][i])[0]
