@@ -1,0 +1,189 @@
+"""Multiplicative and additive bias: paired-simulation m, c and the m/c and alpha fits.
+
+Bias model (DESIGN.md section 1.4): ``<g_meas> = (1 + m) g_true + c`` and, for the
+weak-shear nonlinearity, ``B(gamma) = m + alpha gamma^2``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import pandas as pd
+
+from mcalflow.stats.estimate import _shear_parts, jackknife_cov, occupied_patches, sum_arrays
+
+
+def paired_mc(sums, g_true, correct_selection: bool = True) -> pd.DataFrame:
+    """m and c from the +g/-g halves of a paired simulation, with jackknife errors.
+
+    ``m = (g+ - g-) / (2 g_true) - 1`` and ``c = (g+ + g-) / 2``. The combined ``m``
+    is the least-squares value over the components with nonzero true shear,
+    ``sum_i g_i (g+ - g-)_i / 2 / sum_i g_i^2 - 1``; ``m1``/``m2`` are per component
+    (NaN where the true shear is zero). Jackknife samples drop a patch from both
+    halves at once, so the patch index must be shared by both members of a pair.
+
+    Parameters
+    ----------
+    sums : ShearSums
+        Sums with a ``half`` dim (``"plus"`` sheared by +g_true, ``"minus"`` by -g_true).
+    g_true : (float, float)
+        True shear (g1, g2) of the plus half.
+    correct_selection : bool
+        Include the selection response R_S.
+
+    Returns
+    -------
+    pandas.DataFrame
+        Indexed by ``cut``, columns ``m, m_err, m1, m1_err, m2, m2_err, c1, c1_err,
+        c2, c2_err, npatch``.
+    """
+    if not sums.has_half:
+        raise ValueError("paired_mc needs sums with a 'half' dim (from_table(..., half=...))")
+    gt = np.asarray(g_true, dtype=np.float64).reshape(2)
+    if not np.any(gt != 0):
+        raise ValueError(f"g_true must have a nonzero component (got {tuple(gt)})")
+    arr = sum_arrays(sums)
+    halves = [str(h) for h in sums.dataset["half"].values]
+    ip, im = halves.index("plus"), halves.index("minus")
+    total, loo = _shear_parts(arr, sums.step, correct_selection)
+    occ = occupied_patches(arr)
+
+    def params(g):  # g: [half, ..., comp] -> [..., 5] (m, m1, m2, c1, c2)
+        d = 0.5 * (g[ip] - g[im])
+        c = 0.5 * (g[ip] + g[im])
+        m = (d @ gt) / (gt @ gt) - 1.0
+        with np.errstate(divide="ignore", invalid="ignore"):
+            mi = np.where(gt != 0, d / np.where(gt != 0, gt, 1.0) - 1.0, np.nan)
+        return np.concatenate([m[..., None], mi, c], -1)
+
+    p_tot = params(total.g)  # [cut, 5]
+    p_loo = params(loo.g)  # [patch, cut, 5]
+    rows = []
+    for c in range(len(sums.cuts)):
+        cov = jackknife_cov(p_loo[occ[:, c], c])
+        err = np.sqrt(np.diag(cov))
+        row = {}
+        for k, name in enumerate(("m", "m1", "m2", "c1", "c2")):
+            row[name] = p_tot[c, k]
+            row[f"{name}_err"] = err[k]
+        row["npatch"] = int(occ[:, c].sum())
+        rows.append(row)
+    cols = ["m", "m_err", "m1", "m1_err", "m2", "m2_err", "c1", "c1_err", "c2", "c2_err",
+            "npatch"]
+    return pd.DataFrame(rows, index=pd.Index(sums.cuts, name="cut"))[cols]
+
+
+@dataclass(frozen=True)
+class LinearFit:
+    """Weighted least-squares fit ``y = X beta``."""
+
+    params: np.ndarray  #: best-fit parameters
+    cov: np.ndarray  #: parameter covariance
+    chi2: float
+    dof: int
+
+    @property
+    def errors(self) -> np.ndarray:
+        """1-sigma parameter errors."""
+        return np.sqrt(np.diag(self.cov))
+
+
+@dataclass(frozen=True)
+class MCFit(LinearFit):
+    """Fit of ``<g_meas> = (1 + m) g_true + c``."""
+
+    @property
+    def m(self) -> float:
+        return float(self.params[0])
+
+    @property
+    def c(self) -> float:
+        return float(self.params[1])
+
+    @property
+    def m_err(self) -> float:
+        return float(self.errors[0])
+
+    @property
+    def c_err(self) -> float:
+        return float(self.errors[1])
+
+
+@dataclass(frozen=True)
+class NonlinearFit(LinearFit):
+    """Fit of ``B(gamma) = m + alpha gamma^2``."""
+
+    @property
+    def m(self) -> float:
+        return float(self.params[0])
+
+    @property
+    def alpha(self) -> float:
+        return float(self.params[1])
+
+    @property
+    def m_err(self) -> float:
+        return float(self.errors[0])
+
+    @property
+    def alpha_err(self) -> float:
+        return float(self.errors[1])
+
+
+def weighted_lstsq(X: np.ndarray, y: np.ndarray, sigma: np.ndarray) -> LinearFit:
+    """Weighted least squares with known Gaussian errors ``sigma`` on ``y``.
+
+    The covariance is ``(X^T W X)^-1`` with ``W = diag(1 / sigma^2)`` (not rescaled
+    by chi2; compare ``chi2`` with ``dof`` to judge the errors).
+    """
+    X = np.asarray(X, dtype=np.float64)
+    y = np.asarray(y, dtype=np.float64).ravel()
+    sigma = np.broadcast_to(np.asarray(sigma, dtype=np.float64), y.shape)
+    if np.any(~np.isfinite(sigma)) or np.any(sigma <= 0):
+        raise ValueError("errors must be finite and positive")
+    if X.shape[0] < X.shape[1]:
+        raise ValueError(f"need at least {X.shape[1]} points for the fit (got {X.shape[0]})")
+    Xw = X / sigma[:, None]
+    yw = y / sigma
+    cov = np.linalg.inv(Xw.T @ Xw)
+    beta = cov @ (Xw.T @ yw)
+    chi2 = float(np.sum((yw - Xw @ beta) ** 2))
+    return LinearFit(beta, cov, chi2, X.shape[0] - X.shape[1])
+
+
+def fit_mc(g_true, g_meas, g_err) -> MCFit:
+    """Fit ``<g_meas> = (1 + m) g_true + c`` over many fields (one component).
+
+    Parameters
+    ----------
+    g_true, g_meas, g_err : array_like, shape (n,)
+        True shear, measured shear and its 1-sigma error per field.
+
+    Returns
+    -------
+    MCFit
+        ``m, m_err, c, c_err`` (and ``cov``, ``chi2``, ``dof``).
+    """
+    gt = np.asarray(g_true, dtype=np.float64).ravel()
+    fit = weighted_lstsq(np.column_stack([gt, np.ones_like(gt)]), g_meas, g_err)
+    # slope is 1 + m: shift the parameter, the covariance is unchanged
+    return MCFit(fit.params - np.array([1.0, 0.0]), fit.cov, fit.chi2, fit.dof)
+
+
+def fit_nonlinear(gamma_true, B, B_err) -> NonlinearFit:
+    """Fit the weak-shear nonlinearity ``B(gamma) = m + alpha gamma^2``.
+
+    Parameters
+    ----------
+    gamma_true, B, B_err : array_like, shape (n,)
+        True shear, measured multiplicative bias at that shear and its error.
+
+    Returns
+    -------
+    NonlinearFit
+        ``m, m_err, alpha, alpha_err`` (and ``cov``, ``chi2``, ``dof``).
+    """
+    g = np.asarray(gamma_true, dtype=np.float64).ravel()
+    fit = weighted_lstsq(np.column_stack([np.ones_like(g), g**2]), B, B_err)
+    return NonlinearFit(fit.params, fit.cov, fit.chi2, fit.dof)
