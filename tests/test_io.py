@@ -267,6 +267,26 @@ def test_chunked_write_equals_write_at_once(tmp_path, batch):
         assert once[ext].tobytes() == chunks[ext].tobytes(), ext
 
 
+def test_object_data_prefill_in_blocks(tmp_path, batch, monkeypatch):
+    from mcalflow.io import meds_write
+
+    monkeypatch.setattr(meds_write, "_INIT_BLOCK", 5)  # exercise the appended row blocks
+    write_meds(tmp_path / "blocks.fits", batch)
+    assert_batches_equal(MEDSFile(tmp_path / "blocks.fits").read_batch(0, N), batch)
+
+
+def test_tile_compressed_meds(tmp_path, meds_path, batch):
+    """fpack-style .fits.fz (lossless GZIP tiles) reads through the same slices."""
+    path = str(tmp_path / "tile.fits.fz")
+    with fitsio.FITS(meds_path) as src, fitsio.FITS(path, "rw", clobber=True) as dst:
+        for hdu in src[1:]:
+            kw = {"compress": "GZIP_2", "qlevel": None} if hdu.get_exttype() == "IMAGE_HDU" else {}
+            dst.write(hdu.read(), extname=hdu.get_extname(), **kw)
+    meds = open_input(path)
+    assert isinstance(meds, MEDSFile) and meds.name == "tile"
+    assert_batches_equal(meds.read_batch(5, 12), batch.subset(slice(5, 12)))
+
+
 def test_incomplete_write_leaves_nothing(tmp_path, batch):
     with pytest.raises(MEDSError, match="never written"):
         with MEDSWriter(tmp_path / "part.fits", N, BOX, PSF_SHAPE, has_noise=True,
