@@ -69,8 +69,7 @@ def paired_mc(sums, g_true, correct_selection: bool = True) -> pd.DataFrame:
             row[f"{name}_err"] = err[k]
         row["npatch"] = int(occ[:, c].sum())
         rows.append(row)
-    cols = ["m", "m_err", "m1", "m1_err", "m2", "m2_err", "c1", "c1_err", "c2", "c2_err",
-            "npatch"]
+    cols = ["m", "m_err", "m1", "m1_err", "m2", "m2_err", "c1", "c1_err", "c2", "c2_err", "npatch"]
     return pd.DataFrame(rows, index=pd.Index(sums.cuts, name="cut"))[cols]
 
 

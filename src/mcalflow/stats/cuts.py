@@ -28,7 +28,7 @@ from functools import lru_cache, reduce
 import numpy as np
 
 from mcalflow.config import TYPES
-from mcalflow.schema import OBJECT_COLUMNS, TYPE_QUANTITIES
+from mcalflow.schema import TYPE_QUANTITIES
 
 #: label of the empty cut
 NO_CUT = "all"
@@ -240,9 +240,7 @@ def _rewrite(expr: str) -> tuple[str, list[int]]:
     try:
         for tok in tokenize.generate_tokens(io.StringIO(expr).readline):
             if tok.type == tokenize.ERRORTOKEN and not tok.string.isspace():
-                raise CutError(
-                    f"invalid cut {expr!r}: bad token {tok.string!r}", expr, tok.string
-                )
+                raise CutError(f"invalid cut {expr!r}: bad token {tok.string!r}", expr, tok.string)
             if tok.type == tokenize.OP and tok.string in _LOGICAL:
                 c = tok.start[1]
                 pieces.append(expr[last:c])

@@ -40,8 +40,9 @@ def sum_arrays(sums) -> dict[str, np.ndarray]:
     ds = sums.dataset
     out = {}
     for name, da in ds.data_vars.items():
-        arr = da.transpose(*[d for d in ("half", "patch", "cut", "type", "comp", "assoc")
-                             if d in da.dims]).values
+        arr = da.transpose(
+            *[d for d in ("half", "patch", "cut", "type", "comp", "assoc") if d in da.dims]
+        ).values
         out[name] = arr if "half" in da.dims else arr[None]
     return out
 
@@ -113,10 +114,12 @@ def _shear_parts(arrays, step, correct_selection):
     parts = {}
     for v in ("n", "e_sel", "n_resp", "e_resp"):
         parts[v] = leave_one_out(arrays[v])
-    total = shear_from_sums(*(parts[v][0] for v in ("n", "e_sel", "n_resp", "e_resp")),
-                            step, correct_selection)
-    loo = shear_from_sums(*(parts[v][1] for v in ("n", "e_sel", "n_resp", "e_resp")),
-                          step, correct_selection)
+    total = shear_from_sums(
+        *(parts[v][0] for v in ("n", "e_sel", "n_resp", "e_resp")), step, correct_selection
+    )
+    loo = shear_from_sums(
+        *(parts[v][1] for v in ("n", "e_sel", "n_resp", "e_resp")), step, correct_selection
+    )
     return total, loo
 
 
@@ -178,8 +181,10 @@ def estimate(sums, correct_selection: bool = True) -> pd.DataFrame:
             rows.append(row)
             index.append(cut if half is None else (str(half), cut))
     names = ["cut"] if halves == [None] else ["half", "cut"]
-    idx = pd.Index(index, name="cut") if halves == [None] else pd.MultiIndex.from_tuples(
-        index, names=names
+    idx = (
+        pd.Index(index, name="cut")
+        if halves == [None]
+        else pd.MultiIndex.from_tuples(index, names=names)
     )
     return pd.DataFrame(rows, index=idx)
 

@@ -32,7 +32,7 @@ import numpy as np
 import xarray as xr
 
 from mcalflow.config import TYPES
-from mcalflow.stats.cuts import Cut, cut_columns, parse_cuts
+from mcalflow.stats.cuts import cut_columns, parse_cuts
 from mcalflow.stats.table import as_columns
 
 COMPS = ("e1", "e2")

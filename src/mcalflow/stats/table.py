@@ -60,7 +60,9 @@ def _arrow_to_numpy(col) -> np.ndarray:
         import pyarrow.compute as pc
 
         col = pc.cast(col, "float64")
-        return col.to_numpy(zero_copy_only=False) if hasattr(col, "chunks") is False else (
-            col.to_numpy()
+        return (
+            col.to_numpy(zero_copy_only=False)
+            if hasattr(col, "chunks") is False
+            else (col.to_numpy())
         )
     return col.to_numpy() if hasattr(col, "chunks") else col.to_numpy(zero_copy_only=False)
