@@ -49,6 +49,7 @@ MAX_G = 0.999  # |g| must stay below this (the shape derivative vanishes at |g| 
 NPAR = 6
 LAMBDA0 = 1e-3
 LAMBDA_MAX = 1e12
+CHI2_RESOLUTION = 1e-12  # relative chi2 decrease treated as zero
 
 
 @njit(cache=True, nogil=True)
@@ -297,8 +298,11 @@ def gauss_one(image, weight, jac, row0, col0, Ku, Kuv, Kv, guess, maxiter, tol, 
     for _ in range(maxiter):
         chi2 = _chi2(image, weight, jac, row0, col0, p, Ku, Kuv, Kv, sig_T, True, H, b, d)
         # convergence test on the undamped Gauss-Newton step: near the optimum chi2
-        # changes are below rounding, so step sizes (not chi2) decide
-        if _solve(H, b, dp) and _small_step(dp, p, Tk, tol):
+        # changes are below rounding, so step sizes decide, or a predicted decrease
+        # (b.dp / 2) that chi2 cannot resolve and that is statistically meaningless
+        if _solve(H, b, dp) and (
+            _small_step(dp, p, Tk, tol) or 0.5 * np.dot(b, dp) <= CHI2_RESOLUTION * max(chi2, 1.0)
+        ):
             trial[:] = p + dp
             if _valid(trial, Ku, Kuv, Kv, d)[3]:
                 p[:] = trial

@@ -1,0 +1,346 @@
+"""Estimators against analytic Gaussians: adaptive moments, wmom, Gaussian fit, S/N, flags.
+
+Every expectation is computed here from the Gaussian parameters (or by galsim), never
+from the code under test.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from mcalflow.measure import admom, fit_gauss, render_gauss, wmom
+from mcalflow.measure import flags as F
+from mcalflow.measure.model import model_flux_s2n
+
+SCALE = 0.263
+#: the galsim/ngmix layout for a plain pixel scale: u along columns, v along rows
+J_PLAIN = np.array([[0.0, SCALE], [SCALE, 0.0]])
+
+
+def _rotated_sheared_jacobian(angle_deg=30.0, shear=(0.03, -0.02)):
+    a = math.radians(angle_deg)
+    rot = np.array([[math.cos(a), -math.sin(a)], [math.sin(a), math.cos(a)]])
+    g1, g2 = shear
+    sh = np.array([[1 + g1, g2], [g2, 1 - g1]]) / math.sqrt(1 - g1 * g1 - g2 * g2)
+    return SCALE * rot @ sh @ np.array([[0.0, 1.0], [1.0, 0.0]])
+
+
+J_ROT = _rotated_sheared_jacobian()
+
+
+def cov_from(T, e1, e2):
+    """World covariance [[Cuu, Cuv], [Cuv, Cvv]] of a Gaussian with T and distortion e."""
+    return 0.5 * T * np.array([[1 + e1, e2], [e2, 1 - e1]])
+
+
+def cov_from_g(T, g1, g2):
+    gg = g1 * g1 + g2 * g2
+    return cov_from(T, 2 * g1 / (1 + gg), 2 * g2 / (1 + gg))
+
+
+def draw(shape, jac, row, col, cov, flux=1.0):
+    """Analytic pixel-centre Gaussian: flux |det J| / (2 pi sqrt det C) exp(-chi2 / 2)."""
+    r, c = np.mgrid[: shape[0], : shape[1]].astype(float)
+    u = jac[0, 0] * (r - row) + jac[0, 1] * (c - col)
+    v = jac[1, 0] * (r - row) + jac[1, 1] * (c - col)
+    P = np.linalg.inv(cov)
+    chi2 = P[0, 0] * u * u + 2 * P[0, 1] * u * v + P[1, 1] * v * v
+    norm = flux * abs(np.linalg.det(jac)) / (2 * math.pi * math.sqrt(np.linalg.det(cov)))
+    return norm * np.exp(-0.5 * chi2)
+
+
+def pixel_shift(jac, du, dv):
+    """Pixel offset (dr, dc) of a world offset."""
+    return np.linalg.solve(jac, [du, dv])
+
+
+CASES = [  # T (arcsec^2), e1, e2, world offset du, dv (arcsec)
+    (0.35, 0.0, 0.0, 0.0, 0.0),
+    (0.5, 0.2, -0.1, 0.1, -0.2),
+    (0.8, -0.3, 0.25, -0.3, 0.15),
+    (1.2, 0.05, 0.4, 0.05, 0.3),
+]
+
+
+def _batch(jac, shape=(64, 64), flux=10.0):
+    ims, rows, cols, covs = [], [], [], []
+    row0, col0 = (shape[0] - 1) / 2.0, (shape[1] - 1) / 2.0
+    for T, e1, e2, du, dv in CASES:
+        dr, dc = pixel_shift(jac, du, dv)
+        cov = cov_from(T, e1, e2)
+        ims.append(draw(shape, jac, row0 + dr, col0 + dc, cov, flux))
+        rows.append(row0 + dr)
+        cols.append(col0 + dc)
+        covs.append(cov)
+    n = len(CASES)
+    return (np.array(ims), np.full(n, row0), np.full(n, col0), np.array(rows),
+            np.array(cols), np.array(covs))
+
+
+@pytest.mark.parametrize("jac", [J_PLAIN, J_ROT], ids=["plain", "rot30_sheared"])
+@pytest.mark.parametrize("accelerate", [True, False])
+def test_admom_recovers_gaussians(jac, accelerate):
+    ims, row0, col0, rows, cols, covs = _batch(jac)
+    n = len(ims)
+    res = admom(ims, np.ones_like(ims), np.repeat(jac[None], n, 0), row0, col0,
+                accelerate=accelerate)
+    assert np.all(res["flags"] == 0)
+    for i, (T, e1, e2, _, _) in enumerate(CASES):
+        assert res["T"][i] == pytest.approx(T, rel=1e-6)
+        assert abs(res["e1"][i] - e1) < 1e-6
+        assert abs(res["e2"][i] - e2) < 1e-6
+        assert abs(res["Icc"][i] - covs[i][0, 0]) < 1e-6 * T
+        assert abs(res["Irc"][i] - covs[i][0, 1]) < 1e-6 * T
+        assert abs(res["Irr"][i] - covs[i][1, 1]) < 1e-6 * T
+    np.testing.assert_allclose(res["row"], rows, atol=1e-6, rtol=0)
+    np.testing.assert_allclose(res["col"], cols, atol=1e-6, rtol=0)
+    np.testing.assert_allclose(res["flux"], 10.0, rtol=1e-6)
+
+
+def test_admom_independent_of_guess_and_masked_pixels():
+    ims, row0, col0, _, _, _ = _batch(J_ROT)
+    w = np.ones_like(ims)
+    ref = admom(ims, w, J_ROT, row0, col0)
+    other = admom(ims, w, J_ROT, row0 + 1.0, col0 - 1.0, T_guess=2.0)
+    for key in ("T", "e1", "e2", "row", "col"):
+        np.testing.assert_allclose(other[key], ref[key], rtol=1e-7, atol=1e-7)
+    # pixels with zero weight are ignored whatever their value
+    w[:, 30:33, 25:28] = 0.0
+    masked = admom(ims, w, J_ROT, row0, col0)
+    ims[:, 30:33, 25:28] = 1e6
+    garbage = admom(ims, w, J_ROT, row0, col0)
+    assert np.all(masked["flags"] == 0)
+    for key in ("T", "e1", "e2", "row", "col", "flux", "s2n"):
+        np.testing.assert_array_equal(garbage[key], masked[key])
+
+
+def test_admom_cen_shift():
+    shape = (48, 48)
+    im = draw(shape, J_PLAIN, 30.0, 30.0, cov_from(0.4, 0.0, 0.0))[None]
+    res = admom(im, np.ones_like(im), J_PLAIN, [20.0], [20.0], max_shift=0.5)
+    assert res["flags"][0] & F.CEN_SHIFT
+    assert np.isnan(res["e1"][0]) and np.isfinite(res["row"][0])
+
+
+def _weighted_expectation(cov, delta, fwhm):
+    """Moments about the weight centre of a Gaussian (cov, offset delta) times W."""
+    sig2 = (fwhm / (2 * math.sqrt(2 * math.log(2)))) ** 2
+    W = sig2 * np.eye(2)
+    Cp = np.linalg.inv(np.linalg.inv(cov) + np.linalg.inv(W))
+    mu = Cp @ np.linalg.solve(cov, delta)
+    return Cp + np.outer(mu, mu), W
+
+
+@pytest.mark.parametrize("jac", [J_PLAIN, J_ROT], ids=["plain", "rot30_sheared"])
+def test_wmom_matches_analytic_weighted_moments(jac):
+    shape = (64, 64)
+    row0 = col0 = 31.5
+    fwhm = 1.2
+    wval = 4.0
+    flux = 25.0
+    for T, e1, e2, du, dv in CASES:
+        cov = cov_from(T, e1, e2)
+        dr, dc = pixel_shift(jac, du, dv)
+        im = draw(shape, jac, row0 + dr, col0 + dc, cov, flux)[None]
+        res = wmom(im, np.full_like(im, wval), jac, [row0], [col0], fwhm=fwhm)
+        assert res["flags"][0] == 0
+        M, W = _weighted_expectation(cov, np.array([du, dv]), fwhm)
+        Texp = M[0, 0] + M[1, 1]
+        assert res["T"][0] == pytest.approx(Texp, rel=1e-8)
+        assert res["e1"][0] == pytest.approx((M[0, 0] - M[1, 1]) / Texp, abs=1e-8)
+        assert res["e2"][0] == pytest.approx(2 * M[0, 1] / Texp, abs=1e-8)
+        assert res["Icc"][0] == pytest.approx(M[0, 0], rel=1e-8)
+        assert res["Irr"][0] == pytest.approx(M[1, 1], rel=1e-8)
+        # least-squares amplitude of the weight-function model, from the Gaussian integrals
+        CW = cov + W
+        d = np.array([du, dv])
+        overlap = math.exp(-0.5 * d @ np.linalg.solve(CW, d)) / (
+            2 * math.pi * math.sqrt(np.linalg.det(CW)))
+        detj = abs(np.linalg.det(jac))
+        s_mm = detj / (4 * math.pi * math.sqrt(np.linalg.det(W)))
+        s_im = flux * detj * overlap
+        assert res["flux"][0] == pytest.approx(s_im / s_mm, rel=1e-8)
+        assert res["s2n"][0] == pytest.approx(math.sqrt(wval) * s_im / math.sqrt(s_mm), rel=1e-8)
+        assert res["row"][0] == row0 and res["col"][0] == col0
+
+
+GAUSS_CASES = [  # T_gal, g1, g2, kernel (Irr, Irc, Icc), offset du, dv
+    (0.3, 0.2, -0.1, (0.25, 0.02, 0.3), (0.08, -0.18)),
+    (0.6, -0.35, 0.3, (0.2, 0.0, 0.2), (0.0, 0.0)),
+    (0.1, 0.05, 0.15, (0.35, -0.05, 0.3), (-0.2, 0.1)),
+    (1.0, 0.0, 0.0, (0.0, 0.0, 0.0), (0.1, 0.1)),
+]
+
+
+@pytest.mark.parametrize("jac", [J_PLAIN, J_ROT], ids=["plain", "rot30_sheared"])
+def test_gauss_fit_recovers_prekernel_gaussian(jac):
+    shape = (64, 64)
+    row0 = col0 = 31.5
+    flux = 100.0
+    ims, rows, cols, K = [], [], [], []
+    for T, g1, g2, (kIrr, kIrc, kIcc), (du, dv) in GAUSS_CASES:
+        total = cov_from_g(T, g1, g2) + np.array([[kIcc, kIrc], [kIrc, kIrr]])
+        dr, dc = pixel_shift(jac, du, dv)
+        ims.append(draw(shape, jac, row0 + dr, col0 + dc, total, flux))
+        rows.append(row0 + dr)
+        cols.append(col0 + dc)
+        K.append((kIrr, kIrc, kIcc))
+    ims = np.array(ims)
+    K = np.array(K)
+    n = len(ims)
+    # huge weight: noiseless and S/N ~ 1e6, so the weak priors are negligible
+    res = fit_gauss(ims, np.full_like(ims, 1e10), jac, np.full(n, row0), np.full(n, col0),
+                    K[:, 0], K[:, 1], K[:, 2])
+    assert np.all(res["flags"] == 0), [F.flagstr(f) for f in res["flags"]]
+    for i, (T, g1, g2, _, _) in enumerate(GAUSS_CASES):
+        assert abs(res["e1"][i] - g1) < 1e-6
+        assert abs(res["e2"][i] - g2) < 1e-6
+        assert res["T"][i] == pytest.approx(T, rel=1e-6)
+        cov = cov_from_g(T, g1, g2)
+        assert res["Icc"][i] == pytest.approx(cov[0, 0], rel=1e-6, abs=1e-9)
+        assert res["Irc"][i] == pytest.approx(cov[0, 1], rel=1e-6, abs=1e-9)
+        assert res["Irr"][i] == pytest.approx(cov[1, 1], rel=1e-6, abs=1e-9)
+    np.testing.assert_allclose(res["flux"], flux, rtol=1e-6)
+    np.testing.assert_allclose(res["row"], rows, atol=1e-6, rtol=0)
+    np.testing.assert_allclose(res["col"], cols, atol=1e-6, rtol=0)
+
+
+def test_gauss_fit_noise_is_unbiased_and_converges():
+    # at S/N ~ 275 the fit converges; the mean g over noise realisations stays near truth
+    rng = np.random.default_rng(42)
+    shape = (48, 48)
+    n = 200
+    T, g1, g2 = 0.5, 0.15, -0.1
+    K = np.array([[0.2, 0.01], [0.01, 0.22]])  # [[Icc, Irc], [Irc, Irr]]
+    im0 = draw(shape, J_PLAIN, 23.5, 23.5, cov_from_g(T, g1, g2) + K, 50.0)
+    sigma = 0.02
+    ims = im0[None] + rng.normal(scale=sigma, size=(n,) + shape)
+    res = fit_gauss(ims, np.full_like(ims, sigma**-2), J_PLAIN, 23.5, 23.5,
+                    K[1, 1], K[0, 1], K[0, 0])
+    ok = res["flags"] == 0
+    assert ok.mean() > 0.98
+    expected = math.sqrt(np.sum(im0**2)) / sigma  # sqrt(sum w m^2) of the true model
+    assert np.median(res["s2n"][ok]) == pytest.approx(expected, rel=0.05)
+    err = res["e1"][ok].std() / math.sqrt(ok.sum())
+    assert abs(res["e1"][ok].mean() - g1) < 5 * err + 0.01
+    assert abs(res["e2"][ok].mean() - g2) < 5 * err + 0.01
+
+
+def test_s2n_equals_analytic_for_known_amplitude():
+    shape = (48, 48)
+    wval = 2.5
+    cov = cov_from(0.45, 0.1, -0.2)
+    im = draw(shape, J_ROT, 23.2, 24.1, cov, flux=30.0)[None]
+    w = np.full_like(im, wval)
+    expected = math.sqrt(np.sum(wval * im**2))  # sqrt(sum w m^2), m the true model
+    am = admom(im, w, J_ROT, [23.5], [23.5])
+    assert am["s2n"][0] == pytest.approx(expected, rel=1e-6)
+    assert am["flux"][0] == pytest.approx(30.0, rel=1e-6)
+    g = fit_gauss(im, w * 1e8, J_ROT, [23.5], [23.5], [0.0], [0.0], [0.0])
+    assert g["s2n"][0] / 1e4 == pytest.approx(expected, rel=1e-6)
+    # the shared fit directly
+    flux, s2n = model_flux_s2n(im, w, J_ROT, [23.2], [24.1], [cov[1, 1]], [cov[0, 1]],
+                               [cov[0, 0]])
+    assert flux[0] == pytest.approx(30.0, rel=1e-10)
+    assert s2n[0] == pytest.approx(expected, rel=1e-10)
+
+
+def test_render_gauss_matches_analytic():
+    shape = (40, 44)
+    cov = cov_from(0.6, -0.2, 0.3)
+    out = render_gauss(shape, J_ROT[None], [19.3], [22.8], [cov[1, 1]], [cov[0, 1]],
+                       [cov[0, 0]], [7.0])
+    np.testing.assert_allclose(out[0], draw(shape, J_ROT, 19.3, 22.8, cov, 7.0),
+                               rtol=0, atol=1e-12)
+    bad = render_gauss(shape, J_ROT, [np.nan], [1.0], [0.1], [0.0], [0.1], [1.0])
+    assert np.all(bad == 0)
+
+
+def _flag_batch():
+    shape = (32, 32)
+    good = draw(shape, J_PLAIN, 15.5, 15.5, cov_from(0.4, 0.1, 0.0), 10.0)
+    ims = np.array([good, good, np.zeros(shape), -good, good])
+    w = np.ones_like(ims)
+    w[1] = 0.0
+    ims[4, 15, 15] = np.nan
+    return ims, w
+
+
+@pytest.mark.parametrize("name", ["am", "wmom", "gauss"])
+def test_flags_never_raise(name):
+    ims, w = _flag_batch()
+    n = len(ims)
+    r0 = np.full(n, 15.5)
+    if name == "am":
+        res = admom(ims, w, J_PLAIN, r0, r0)
+    elif name == "wmom":
+        res = wmom(ims, w, J_PLAIN, r0, r0)
+    else:
+        res = fit_gauss(ims, w, J_PLAIN, r0, r0, np.full(n, 0.1), np.zeros(n), np.full(n, 0.1))
+    assert set(res) == {"flags", "e1", "e2", "T", "flux", "s2n", "row", "col", "Irr", "Irc",
+                        "Icc"}
+    for key, arr in res.items():
+        assert arr.shape == (n,)
+        assert arr.dtype == (np.int64 if key == "flags" else np.float64)
+    flags = res["flags"]
+    assert flags[0] == 0
+    assert flags[1] == F.NO_GOOD_PIXELS
+    assert flags[2] & F.NONPOS_FLUX
+    assert flags[3] & F.NONPOS_FLUX
+    assert flags[4] != 0  # NaN pixel: a flagged row, not a NaN-valued good row
+    for key in ("e1", "e2", "T", "flux", "s2n", "Irr", "Irc", "Icc"):
+        assert np.all(np.isfinite(res[key][flags == 0]))
+        assert np.all(np.isnan(res[key][flags != 0]))
+    assert np.all(np.isfinite(res["row"])) and np.all(np.isfinite(res["col"]))
+
+
+def test_empty_batch():
+    z = np.zeros((0, 8, 8))
+    for res in (admom(z, z, np.zeros((0, 2, 2)), [], []), wmom(z, z, J_PLAIN, [], [])):
+        assert all(len(v) == 0 for v in res.values())
+
+
+galsim = pytest.importorskip("galsim")
+
+
+def _galsim_jacobian(wcs):
+    # [[dudrow, dudcol], [dvdrow, dvdcol]] with row = y, col = x
+    return np.array([[wcs.dudy, wcs.dudx], [wcs.dvdy, wcs.dvdx]])
+
+
+@pytest.mark.parametrize("g", [(0.1, -0.05), (-0.2, 0.3)])
+def test_sheared_by_galsim(g):
+    wcs = galsim.JacobianWCS(0.25, 0.04, -0.03, 0.27)
+    jac = _galsim_jacobian(wcs)
+    sigma = 0.55
+    shift = (0.12, -0.07)
+    obj = galsim.Gaussian(sigma=sigma, flux=12.0).shear(g1=g[0], g2=g[1]).shift(*shift)
+    im = obj.drawImage(nx=64, ny=64, wcs=wcs, method="no_pixel").array[None]
+    row0 = col0 = 31.5  # galsim's true centre of an even stamp, zero-based
+    shear = galsim.Shear(g1=g[0], g2=g[1])
+    res = admom(im, np.ones_like(im), jac, [row0], [col0])
+    assert res["flags"][0] == 0
+    assert res["e1"][0] == pytest.approx(shear.e1, abs=1e-6)
+    assert res["e2"][0] == pytest.approx(shear.e2, abs=1e-6)
+    # galsim shears preserve area: det C = sigma^4
+    assert res["T"][0] == pytest.approx(2 * sigma**2 / math.sqrt(1 - shear.e**2), rel=1e-6)
+    dr, dc = pixel_shift(jac, *shift)
+    assert res["row"][0] == pytest.approx(row0 + dr, abs=1e-6)
+    assert res["col"][0] == pytest.approx(col0 + dc, abs=1e-6)
+    assert res["flux"][0] == pytest.approx(12.0, rel=1e-6)
+
+    # the Gaussian fit, with a galsim Gaussian PSF as kernel, returns the reduced shear
+    psf_sigma = 0.4
+    # tight gsparams: the convolution is drawn by FFT, whose default accuracy is ~1e-5
+    gsp = galsim.GSParams(kvalue_accuracy=1e-12, maxk_threshold=1e-12, folding_threshold=1e-8)
+    conv = galsim.Convolve(obj, galsim.Gaussian(sigma=psf_sigma), gsparams=gsp)
+    imc = conv.drawImage(nx=64, ny=64, wcs=wcs, method="no_pixel").array[None]
+    k = psf_sigma**2
+    fit = fit_gauss(imc, np.full_like(imc, 1e10), jac, [row0], [col0], [k], [0.0], [k])
+    assert fit["flags"][0] == 0
+    assert fit["e1"][0] == pytest.approx(g[0], abs=1e-6)
+    assert fit["e2"][0] == pytest.approx(g[1], abs=1e-6)
+    assert fit["T"][0] == pytest.approx(2 * sigma**2 / math.sqrt(1 - shear.e**2), rel=1e-6)
