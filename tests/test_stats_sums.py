@@ -1,0 +1,184 @@
+"""ShearSums: sums against brute force, merging, NaN handling, netCDF round trip."""
+
+import numpy as np
+import pandas as pd
+import pyarrow as pa
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from mcalflow.config import TYPES
+from mcalflow.stats.sums import ShearSums
+from mcalflow.stats.synthetic import synthetic_catalog
+
+CUTS = ["all", "s2n > 12 & T_ratio > 0.8", "flags == 0"]
+
+
+def _cat(n=3000, seed=0, nan_fraction=0.05, npatch=7):
+    cat = synthetic_catalog(n, seed=seed, npatch=npatch, nan_fraction=nan_fraction)
+    cat["w"] = np.random.default_rng(seed + 1).uniform(0.5, 2.0, len(cat["id"]))
+    return cat
+
+
+def _subset(cat, idx):
+    return {k: v[idx] for k, v in cat.items()}
+
+
+def assert_sums_close(a: ShearSums, b: ShearSums, rtol=1e-12):
+    da, db = a.dataset, b.dataset
+    assert list(da.data_vars) == list(db.data_vars)
+    np.testing.assert_array_equal(da["patch"], db["patch"])
+    np.testing.assert_array_equal(da["nobj"].values, db["nobj"].values)
+    for v in da.data_vars:
+        x, y = da[v].values, db[v].values
+        scale = np.abs(y).max() if y.size else 0.0
+        np.testing.assert_allclose(x, y, rtol=rtol, atol=rtol * scale, err_msg=v)
+    assert da.attrs == db.attrs
+
+
+def test_sums_match_brute_force():
+    cat = _cat()
+    s = ShearSums.from_table(cat, CUTS, patch="patch", weight="w")
+    ds = s.dataset
+    w = cat["w"]
+    fin = {t: np.isfinite(cat[f"e1_{t}"]) & np.isfinite(cat[f"e2_{t}"]) for t in TYPES}
+    for cut in CUTS:
+        for t in TYPES:
+            for p in ds["patch"].values:
+                inp = cat["patch"] == p
+
+                def mask(mt, cut=cut, inp=inp):
+                    if cut == "all":
+                        return inp.copy()
+                    if cut == "flags == 0":
+                        return inp & (cat[f"flags_{mt}"] == 0)
+                    return inp & (cat[f"s2n_{mt}"] > 12) & (cat[f"T_ratio_{mt}"] > 0.8)
+
+                sel = mask(t) & fin["noshear"]
+                resp = mask("noshear") & fin[t]
+                at = dict(patch=p, cut=cut, type=t)
+                assert ds["nobj"].sel(at).item() == sel.sum()
+                np.testing.assert_allclose(ds["n"].sel(at), w[sel].sum(), rtol=1e-12)
+                np.testing.assert_allclose(ds["w2"].sel(at), (w[sel] ** 2).sum(), rtol=1e-12)
+                np.testing.assert_allclose(ds["n_resp"].sel(at), w[resp].sum(), rtol=1e-12)
+                for comp in ("e1", "e2"):
+                    e_ns = cat[f"{comp}_noshear"]
+                    e_t = cat[f"{comp}_{t}"]
+                    atc = dict(at, comp=comp)
+                    np.testing.assert_allclose(
+                        ds["e_sel"].sel(atc), (w * e_ns)[sel].sum(), rtol=1e-10, atol=1e-10
+                    )
+                    np.testing.assert_allclose(
+                        ds["ee_sel"].sel(atc), (w * e_ns**2)[sel].sum(), rtol=1e-10
+                    )
+                    np.testing.assert_allclose(
+                        ds["e_resp"].sel(atc), (w * e_t)[resp].sum(), rtol=1e-10, atol=1e-10
+                    )
+
+
+def test_nan_never_poisons():
+    cat = _cat(nan_fraction=0.2)
+    cat["e2_noshear"][:10] = np.inf
+    cat["w"][10:20] = np.nan
+    s = ShearSums.from_table(cat, CUTS, patch="patch", weight="w")
+    for v in s.dataset.data_vars:
+        assert np.isfinite(s.dataset[v].values).all(), v
+    assert s.dataset["nobj"].sel(cut="all", type="noshear").sum() == len(cat["id"]) - 20
+
+
+@settings(max_examples=25, deadline=None)
+@given(
+    seed=st.integers(0, 2**16),
+    nparts=st.integers(1, 8),
+    weighted=st.booleans(),
+)
+def test_merge_equals_whole(seed, nparts, weighted):
+    cat = _cat(n=600, seed=seed, nan_fraction=0.1, npatch=9)
+    rng = np.random.default_rng(seed)
+    part = rng.integers(0, nparts, len(cat["id"]))
+    weight = "w" if weighted else None
+    whole = ShearSums.from_table(cat, CUTS, patch="patch", weight=weight)
+    pieces = [
+        ShearSums.from_table(_subset(cat, part == k), CUTS, patch="patch", weight=weight)
+        for k in rng.permutation(nparts)
+    ]
+    merged = sum(pieces)
+    assert_sums_close(merged, whole)
+    # every estimate is independent of the partition
+    pd.testing.assert_frame_equal(merged.estimate(), whole.estimate(), rtol=1e-9, atol=1e-13)
+    pd.testing.assert_frame_equal(
+        merged.estimate(correct_selection=False),
+        whole.estimate(correct_selection=False),
+        rtol=1e-9,
+        atol=1e-13,
+    )
+
+
+def test_merge_is_associative_and_commutative():
+    cat = _cat()
+    idx = np.array_split(np.arange(len(cat["id"])), 3)
+    a, b, c = (ShearSums.from_table(_subset(cat, i), CUTS, patch="patch") for i in idx)
+    assert_sums_close((a + b) + c, a + (b + c))
+    assert_sums_close(a + b, b + a)
+    assert_sums_close(a + ShearSums.empty(CUTS), a)
+
+
+def test_input_types_agree():
+    cat = _cat(n=500)
+    ref = ShearSums.from_table(cat, CUTS, patch="patch")
+    assert_sums_close(ShearSums.from_table(pa.table(cat), CUTS, patch="patch"), ref)
+    assert_sums_close(ShearSums.from_table(pd.DataFrame(cat), CUTS, patch="patch"), ref)
+    assert_sums_close(ShearSums.from_table(cat, CUTS, patch=cat["patch"]), ref)
+
+
+def test_patch_none_and_npatch():
+    cat = _cat(n=500, npatch=4)
+    s = ShearSums.from_table(cat, CUTS)
+    np.testing.assert_array_equal(s.patches, [0])
+    s = ShearSums.from_table(cat, CUTS, patch="patch", npatch=10)
+    np.testing.assert_array_equal(s.patches, np.arange(10))
+    assert s.dataset["nobj"].sel(patch=slice(4, None)).sum() == 0
+    with pytest.raises(ValueError, match="patch values"):
+        ShearSums.from_table(cat, CUTS, patch="patch", npatch=3)
+
+
+def test_incompatible_merges_are_refused():
+    cat = _cat(n=300)
+    a = ShearSums.from_table(cat, CUTS, patch="patch")
+    with pytest.raises(ValueError, match="different cuts"):
+        a + ShearSums.from_table(cat, CUTS[:2], patch="patch")
+    with pytest.raises(ValueError, match="different steps"):
+        a + ShearSums.from_table(cat, CUTS, patch="patch", step=0.02)
+    with pytest.raises(ValueError, match="paired"):
+        a + ShearSums.from_table(cat, CUTS, patch="patch", half="plus")
+
+
+def test_halves():
+    cat = _cat(n=400)
+    half = np.where(np.arange(400) % 3 == 0, "minus", "plus")
+    s = ShearSums.from_table(cat, CUTS, patch="patch", half=half)
+    plus = ShearSums.from_table(_subset(cat, half == "plus"), CUTS, patch="patch", half="plus")
+    minus = ShearSums.from_table(_subset(cat, half == "minus"), CUTS, patch="patch", half="minus")
+    assert_sums_close(plus + minus, s)
+    signs = np.where(half == "plus", 1, -1)
+    assert_sums_close(ShearSums.from_table(cat, CUTS, patch="patch", half=signs), s)
+    assert s.dataset["nobj"].sel(half="minus", cut="all", type="noshear").sum() == 134
+
+
+def test_netcdf_round_trip(tmp_path):
+    cat = _cat(n=800)
+    cat["z"] = np.linspace(0, 2, len(cat["id"]))
+    for kw in ({}, {"half": np.where(np.arange(800) % 2, "plus", "minus"), "assoc": ["z"]}):
+        s = ShearSums.from_table(cat, CUTS, patch="patch", weight="w", step=0.02, **kw)
+        path = tmp_path / "sums.nc"
+        s.to_netcdf(path)
+        back = ShearSums.open(path)
+        assert back == s
+        assert back.cuts == CUTS and back.step == 0.02
+        assert_sums_close(back + back, s + s)
+
+
+def test_size_independent_of_rows():
+    small = ShearSums.from_table(_cat(n=100), CUTS, patch="patch", npatch=50)
+    big = ShearSums.from_table(_cat(n=20000), CUTS, patch="patch", npatch=50)
+    assert small.nbytes == big.nbytes
