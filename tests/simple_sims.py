@@ -6,19 +6,20 @@ import galsim
 import numpy as np
 
 from mcalflow.metacal.wcs import galsim_wcs
-from mcalflow.stamps import StampBatch
+from mcalflow.stamps import StampBatch, pixel_jacobian
 
 SCALE = 0.263
 PSF = galsim.Moffat(beta=3.5, fwhm=0.9).shear(g1=0.0, g2=0.025)
-DIAGONAL = np.diag([SCALE, SCALE])
+DIAGONAL = pixel_jacobian(SCALE)
 
 
 def rotated_jacobian(scale=SCALE, angle_deg=30.0, wcs_shear=0.02) -> np.ndarray:
-    """A Jacobian rotated by ``angle_deg`` with a WCS shear (MEDS order)."""
+    """A pixel scale rotated by ``angle_deg`` with a WCS shear, in MEDS order."""
     th = np.deg2rad(angle_deg)
     rot = np.array([[np.cos(th), -np.sin(th)], [np.sin(th), np.cos(th)]])
     shear = np.array([[1 + wcs_shear, 0.0], [0.0, 1 - wcs_shear]]) / np.sqrt(1 - wcs_shear**2)
-    return scale * rot @ shear
+    uv_of_xy = scale * rot @ shear  # (u, v) from (x, y) = (col, row)
+    return uv_of_xy[:, ::-1]  # columns reordered to (row, col)
 
 
 def ring_batch(

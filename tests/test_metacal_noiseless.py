@@ -8,11 +8,11 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from simple_sims import DIAGONAL, ring_batch, rotated_jacobian, shear_and_response
 
 from mcalflow.batch import measure_types
 from mcalflow.config import ESTIMATORS, KERNELS, MetacalConfig
 from mcalflow.metacal import get_metacal
-from simple_sims import DIAGONAL, rotated_jacobian, ring_batch, shear_and_response
 
 G = 0.02
 ENGINES = ("galsim",)

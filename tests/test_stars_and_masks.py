@@ -4,10 +4,11 @@ from __future__ import annotations
 
 import galsim
 import numpy as np
+from simple_sims import ring_batch, star_batch
 
 from mcalflow import MetacalConfig, StampBatch, measure_batch
 from mcalflow.metacal.missing import replace_masked
-from simple_sims import ring_batch, star_batch
+from mcalflow.stamps import pixel_jacobian
 
 
 def test_stars_have_zero_response():
@@ -37,13 +38,13 @@ def test_mask_fill_is_exact_for_gaussians():
     bmask[0, :, 25] = 1
     bmask[0, 20, 30] = 1
     bad = np.where(bmask != 0, 1e4, img)
-    jac = np.diag([0.263, 0.263])[None]
+    jac = pixel_jacobian(0.263)[None]
     filled, weight, mfrac, flags = replace_masked(
-        bad, np.ones_like(img), bmask, jac, np.array([23.4]), np.array([23.8]))
+        bad, np.full(img.shape, 1e8), bmask, jac, np.array([23.4]), np.array([23.8]))
     assert flags[0] == 0
     np.testing.assert_allclose(filled, img, atol=1e-7 * img.max())
     assert mfrac[0] == 49 / 48**2
-    sym = replace_masked(bad, np.ones_like(img), bmask, jac, np.array([23.4]),
+    sym = replace_masked(bad, np.full(img.shape, 1e8), bmask, jac, np.array([23.4]),
                          np.array([23.8]), symmetrize=True)
     rotated = np.rot90(bmask[0] != 0)
     assert sym[2][0] == np.mean((bmask[0] != 0) | rotated)

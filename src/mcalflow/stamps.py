@@ -19,6 +19,15 @@ from mcalflow.measure import flags as F
 DEFAULT_PIXEL_SCALE = 0.263  # arcsec / pixel (DECam)
 
 
+def pixel_jacobian(scale: float = DEFAULT_PIXEL_SCALE) -> np.ndarray:
+    """The Jacobian of a plain pixel scale: u along columns, v along rows.
+
+    In the MEDS order ``[[dudrow, dudcol], [dvdrow, dvdcol]]`` that is
+    ``[[0, scale], [scale, 0]]`` (ngmix ``DiagonalJacobian``, GalSim ``PixelScale``).
+    """
+    return np.array([[0.0, scale], [scale, 0.0]])
+
+
 class StampError(ValueError):
     """Bad stamp input; carries the offending value and what was allowed."""
 
@@ -106,8 +115,8 @@ class StampBatch:
             PSF images; a single 2-D PSF is broadcast to all objects. Each is
             normalised to unit sum (objects with a non-positive sum are flagged).
         jacobian : array_like (N, 2, 2) or (2, 2), optional
-            ``[[dudrow, dudcol], [dvdrow, dvdcol]]`` in arcsec/pixel; default
-            0.263 on the diagonal.
+            ``[[dudrow, dudcol], [dvdrow, dvdcol]]`` in arcsec/pixel; default a
+            0.263"/pixel scale, :func:`pixel_jacobian` (u along columns, v along rows).
         row0, col0, psf_row0, psf_col0 : array_like (N,), optional
             Centres in zero-based pixels; default ``(n - 1) / 2``.
         bmask : array_like (N, ny, nx) of int, optional
@@ -142,7 +151,7 @@ class StampBatch:
         _, py, px = psf.shape
 
         if jacobian is None:
-            jacobian = np.diag([DEFAULT_PIXEL_SCALE, DEFAULT_PIXEL_SCALE])
+            jacobian = pixel_jacobian()
         jacobian = np.asarray(jacobian, dtype=np.float64)
         if jacobian.shape == (2, 2):
             jacobian = np.broadcast_to(jacobian, (n, 2, 2))

@@ -17,7 +17,7 @@ from mcalflow.io import meds_layout as L
 from mcalflow.io.assemble import batch_from_stored
 from mcalflow.io.errors import MEDSError
 from mcalflow.io.protocol import check_range, input_stem
-from mcalflow.stamps import DEFAULT_PIXEL_SCALE, StampBatch
+from mcalflow.stamps import StampBatch, pixel_jacobian
 
 _FITS_BLOCK = 2880
 _GAP_FACTOR = 2.0  # read one contiguous span if it is at most this much larger than needed
@@ -135,7 +135,7 @@ class MEDSFile:
         for (i, j), name in np.ndenumerate(np.array([["dudrow", "dudcol"], ["dvdrow", "dvdcol"]])):
             jac[:, i, j] = col(name)[:, c]
         # missing cutouts have junk geometry: give them a harmless one, zero weight flags them
-        jac[~ok] = np.diag([DEFAULT_PIXEL_SCALE, DEFAULT_PIXEL_SCALE])
+        jac[~ok] = pixel_jacobian()
         row0 = np.where(ok, col("cutout_row")[:, c] + reader.offset[:, 0], (bmax - 1) / 2)
         col0 = np.where(ok, col("cutout_col")[:, c] + reader.offset[:, 1], (bmax - 1) / 2)
         prow0 = np.where(ok, col("psf_cutout_row")[:, c] + preader.offset[:, 0], (pmax[0] - 1) / 2)

@@ -21,14 +21,14 @@ from mcalflow.sims.config import SimConfig
 from mcalflow.sims.design import SimDescription
 from mcalflow.sims.preselect import measured_s2n, preselect_mask
 from mcalflow.sims.render import render_range
-from mcalflow.stamps import StampBatch
+from mcalflow.stamps import StampBatch, pixel_jacobian
 
 ARRAYS = ("image", "noise", "weight", "bmask", "psf", "row0", "col0")
 
 
 def jacobian(cfg: SimConfig) -> np.ndarray:
     """The (constant) pixel Jacobian of every stamp."""
-    return np.diag([cfg.scale, cfg.scale])
+    return pixel_jacobian(cfg.scale)
 
 
 def render_chunk(cfg: SimConfig, start: int, stop: int, tmpdir: str) -> dict:

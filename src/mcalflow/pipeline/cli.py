@@ -1,0 +1,121 @@
+"""`mcalflow run` and `mcalflow summarize`."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+import yaml
+
+from mcalflow.config import MetacalConfig
+from mcalflow.stats.sums import DEFAULT_CUTS
+
+#: keys of run.yaml that are not MetacalConfig fields
+RUN_KEYS = ("cuts", "npatch", "batch_size")
+
+
+def load_config(path: str | None, overrides: dict) -> tuple[MetacalConfig, dict]:
+    """MetacalConfig and run options from a YAML file plus command-line overrides.
+
+    Parameters
+    ----------
+    path : str or None
+        ``run.yaml`` with any of: engine, kernel, estimator, step, fixnoise, seed,
+        types, symmetrize_mask, max_mfrac, wmom_fwhm, cuts (list), npatch, batch_size.
+    overrides : dict
+        Values given on the command line (None entries are ignored).
+
+    Returns
+    -------
+    MetacalConfig, dict
+    """
+    data = {}
+    if path:
+        with open(path) as fh:
+            data = yaml.safe_load(fh) or {}
+        if not isinstance(data, dict):
+            raise ValueError(f"{path}: expected a mapping of options")
+    data.update({k: v for k, v in overrides.items() if v is not None})
+    run = {"cuts": list(DEFAULT_CUTS), "npatch": 100, "batch_size": 100}
+    for key in RUN_KEYS:
+        if key in data:
+            run[key] = data.pop(key)
+    if isinstance(run["cuts"], str):
+        run["cuts"] = [run["cuts"]]
+    return MetacalConfig.from_dict(data), run
+
+
+def register(sub) -> None:
+    """Add the ``run`` and ``summarize`` sub-commands."""
+    p = sub.add_parser("run", help="measure inputs on Dask: Parquet catalog, sums, summary")
+    p.add_argument("inputs", nargs="+", help="MEDS files, Zarr stores, globs, or a sim directory")
+    p.add_argument("--out", required=True, help="output directory")
+    p.add_argument("--config", help="run.yaml with metacal and run options")
+    where = p.add_mutually_exclusive_group()
+    where.add_argument("--workers", type=int, default=2, help="LocalCluster workers (default 2)")
+    where.add_argument("--scheduler", help="address of an existing scheduler, tcp://host:port")
+    p.add_argument("--paired", action="store_true", help="paired +g/-g simulation directory")
+    p.add_argument("--shear", type=float, nargs=2, metavar=("G1", "G2"),
+                   help="true shear of the plus half (default from sim.json)")
+    p.add_argument("--cut", action="append", dest="cuts", help="a cut (repeatable)")
+    p.add_argument("--batch-size", type=int, dest="batch_size")
+    p.add_argument("--npatch", type=int)
+    p.add_argument("--engine", choices=("galsim", "fourier"))
+    p.add_argument("--seed", type=int)
+    p.add_argument("--no-progress", action="store_true")
+    p.set_defaults(func=_run)
+
+    s = sub.add_parser("summarize", help="new cuts from a run's catalog, without re-measuring")
+    s.add_argument("out", help="run directory")
+    s.add_argument("--cut", action="append", dest="cuts", required=True)
+    s.add_argument("--npatch", type=int)
+    s.add_argument("--no-selection", action="store_true", help="also show uncorrected")
+    s.set_defaults(func=_summarize)
+
+
+def _run(args: argparse.Namespace) -> int:
+    from mcalflow.pipeline.cluster import dask_client
+    from mcalflow.pipeline.survey import RunSpec, format_summary, run_survey
+    from mcalflow.stats.sums import ShearSums
+
+    try:
+        config, run = load_config(args.config, {
+            "cuts": args.cuts, "batch_size": args.batch_size, "npatch": args.npatch,
+            "engine": args.engine, "seed": args.seed,
+        })
+        spec = RunSpec(inputs=args.inputs, out=args.out, config=config, cuts=tuple(run["cuts"]),
+                       npatch=run["npatch"], batch_size=run["batch_size"], paired=args.paired,
+                       shear=tuple(args.shear) if args.shear else None)
+        from mcalflow.pipeline.survey import resolve_inputs
+
+        resolve_inputs(spec)  # every input error before a cluster starts
+    except (ValueError, FileNotFoundError, OSError) as err:
+        print(f"mcalflow run: error: {err}", file=sys.stderr)
+        return 2
+    with dask_client(workers=args.workers, scheduler=args.scheduler) as client:
+        summary = run_survey(spec, client=client, progress=not args.no_progress)
+    import os
+
+    sums = ShearSums.open(os.path.join(args.out, "sums.nc"))
+    shear = tuple(summary["true_shear"]) if "true_shear" in summary else None
+    print(format_summary(sums, shear))
+    rate = summary.get("objects_per_second") or 0.0
+    flagged = summary["flag_counts"]["flagged"]
+    print(f"{summary['objects']} objects ({flagged} flagged) in {summary['seconds']:.1f} s "
+          f"({rate:.1f} objects/s); catalog and sums in {args.out}")
+    return 0
+
+
+def _summarize(args: argparse.Namespace) -> int:
+    from mcalflow.pipeline.survey import format_summary, summarize_catalog
+
+    try:
+        sums, shear = summarize_catalog(args.out, args.cuts, npatch=args.npatch)
+    except (ValueError, FileNotFoundError, RuntimeError) as err:
+        print(f"mcalflow summarize: error: {err}", file=sys.stderr)
+        return 2
+    print(format_summary(sums, shear))
+    if args.no_selection and not sums.has_half:
+        print("-- without selection correction --")
+        print(sums.format_table(correct_selection=False))
+    return 0

@@ -1,0 +1,152 @@
+"""The Dask graph: object ranges -> StampBatch -> measure_batch -> Parquet part + sums.
+
+Pure functions only: :func:`plan_parts` lists the work, :func:`run_part` does one
+part on a worker, :func:`build_graph` wires them into a ``dask.bag`` reduction to one
+ShearSums. Parts are named by (input, start), so a re-run finds finished parts and
+reads their stored sums instead of measuring again (resume).
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from dataclasses import dataclass
+
+import dask.bag as db
+
+from mcalflow.batch import measure_batch
+from mcalflow.config import MetacalConfig
+from mcalflow.io.catalog import part_name, write_part
+from mcalflow.io.inputs import open_input
+from mcalflow.stats.sums import ShearSums
+
+SUMS_SUFFIX = ".sums.nc"
+
+
+@dataclass(frozen=True)
+class Part:
+    """One unit of work: objects ``start <= i < stop`` of one input.
+
+    Attributes
+    ----------
+    input : str
+        Input path (MEDS file or Zarr store).
+    start, stop : int
+    path : str
+        Destination Parquet part; its stored sums sit beside it (``*.sums.nc``).
+    half : str or None
+        ``"plus"``/``"minus"`` for members of paired simulations.
+    """
+
+    input: str
+    start: int
+    stop: int
+    path: str
+    half: str | None = None
+
+    @property
+    def sums_path(self) -> str:
+        return self.path[: -len(".parquet")] + SUMS_SUFFIX
+
+    def is_complete(self) -> bool:
+        """Both the part and its sums exist (the part is renamed into place last)."""
+        return os.path.exists(self.path) and os.path.exists(self.sums_path)
+
+
+@dataclass(frozen=True)
+class SumsSpec:
+    """How a part's catalog is turned into ShearSums."""
+
+    cuts: tuple[str, ...]
+    npatch: int
+    step: float
+
+    def sums(self, table, half: str | None) -> ShearSums:
+        """ShearSums of one measured table; patches are ``patch mod npatch``."""
+        patch = table.column("patch").to_numpy() % self.npatch
+        return ShearSums.from_table(table, cuts=list(self.cuts), patch=patch, step=self.step,
+                                    half=half, npatch=self.npatch)
+
+
+def plan_parts(
+    inputs: list[str], catalog_dir: str, batch_size: int, halves: dict[str, str] | None = None
+) -> list[Part]:
+    """Split every input into parts of at most ``batch_size`` objects.
+
+    Parameters
+    ----------
+    inputs : list of str
+        Input paths (already expanded and validated).
+    catalog_dir : str
+        Directory of the Parquet parts.
+    batch_size : int
+        Objects per part (and per StampBatch).
+    halves : dict, optional
+        ``{input: "plus" | "minus"}`` for paired simulations.
+
+    Returns
+    -------
+    list of Part
+    """
+    if batch_size < 1:
+        raise ValueError(f"batch size must be >= 1 (got {batch_size})")
+    parts = []
+    for path in inputs:
+        n = len(open_input(path))
+        for start in range(0, n, batch_size):
+            name = part_name(path, start)
+            parts.append(Part(path, start, min(n, start + batch_size),
+                              os.path.join(catalog_dir, name),
+                              None if halves is None else halves[path]))
+    names = [p.path for p in parts]
+    if len(set(names)) != len(names):
+        raise ValueError("two inputs have the same file stem; their catalog parts would clash")
+    return parts
+
+
+def run_part(part: Part, config: MetacalConfig, spec: SumsSpec) -> ShearSums:
+    """Measure one part (or read its stored sums when it is complete already).
+
+    The sums are written before the Parquet part is renamed into place, so a part on
+    disk always has its sums, and an interrupted run never leaves a partial part.
+    """
+    if part.is_complete():
+        return ShearSums.open(part.sums_path)
+    batch = open_input(part.input).read_batch(part.start, part.stop)
+    table = measure_batch(batch, config)
+    sums = spec.sums(table, part.half)
+    _write_sums_atomic(sums, part.sums_path)
+    write_part(table, part.path)
+    return sums
+
+
+def build_graph(parts: list[Part], config: MetacalConfig, spec: SumsSpec, split_every: int = 8):
+    """The lazy reduction of all parts to one ShearSums (a dask Item)."""
+    bag = db.from_sequence(parts, npartitions=max(1, len(parts)))
+    return bag.map(run_part, config=config, spec=spec).reduction(
+        _sum_partition, _sum_partition, split_every=split_every
+    )
+
+
+def _sum_partition(items) -> ShearSums:
+    """Add ShearSums in their given order (partition order is deterministic)."""
+    items = list(items)
+    total = items[0]
+    for s in items[1:]:
+        total = total + s
+    return total
+
+
+def _write_sums_atomic(sums: ShearSums, path: str) -> None:
+    directory = os.path.dirname(os.path.abspath(path))
+    os.makedirs(directory, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=directory, prefix="." + os.path.basename(path) + ".",
+                               suffix=".tmp")
+    os.close(fd)
+    try:
+        sums.to_netcdf(tmp)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+        raise
