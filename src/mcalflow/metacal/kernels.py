@@ -10,7 +10,8 @@ and reconvolving does not amplify noise where the PSF has no power:
   and of 120 degrees (twelve 30-degree steps, which removes every azimuthal mode up to
   m = 12, including the spin-1/2/3 terms the 90/120/180 recipe targets), dilated by the
   same ``1 + 2(d - 1)`` that makes it cover the PSF's major axis, times ``1 + 2|step|``.
-  It is drawn once on the PSF grid and used as an image by the engines.
+  It is drawn once on a grid that holds the rotated PSF stamp and used as an
+  image by the engines.
 - ``gauss``: the widest-needed round Gaussian that stays *below* the PSF's Fourier
   amplitude everywhere the PSF is above 1e-2 of its peak (so the ratio kernel/PSF never
   exceeds one in that band and the kernel is negligible beyond it), times
@@ -48,8 +49,8 @@ class Kernels:
     sigma : ndarray (N,)
         Gaussian sigma in arcsec (``fitgauss``/``gauss``); NaN for ``symmetrize``.
     image : ndarray (N, ky, kx) or None
-        For ``symmetrize``: the kernel drawn (unit sum, no extra pixel) on the PSF
-        grid, centred on the stamp's true centre.
+        For ``symmetrize``: the kernel drawn (unit sum, no extra pixel) on a square
+        grid large enough for the rotated PSF stamp, centred on its true centre.
     Irr, Irc, Icc, T : ndarray (N,)
         Gaussian-fit moments of the kernel in arcsec^2.
     flags : ndarray (N,)
@@ -127,11 +128,12 @@ def make_kernels(
         sigma = np.array([_gauss_sigma(psf[i], jacobian[i]) for i in range(n)]) * grow
     elif kind == "symmetrize":
         sigma = np.full(n, np.nan)
-        image = np.zeros_like(psf)
+        size = _symmetrized_size(psf.shape[1:], np.nanmax(dilation * grow, initial=1.0))
+        image = np.zeros((n, size, size))
         for i in range(n):
             if flags[i] == 0:
                 image[i] = _draw_symmetrized(psf[i], jacobian[i], psf_row0[i], psf_col0[i],
-                                             dilation[i] * grow)
+                                             dilation[i] * grow, size)
     else:
         raise ValueError(f"unknown kernel {kind!r}; allowed fitgauss, symmetrize, gauss")
 
@@ -163,7 +165,17 @@ def _largest_eigenvalue(Irr, Irc, Icc):
     return half_tr + np.sqrt(0.25 * (Icc - Irr) ** 2 + Irc**2)
 
 
-def _draw_symmetrized(psf, jacobian, row0, col0, dilation) -> np.ndarray:
+def _symmetrized_size(psf_shape, dilation: float) -> int:
+    """Odd square size that holds the rotated copies of the whole PSF stamp, dilated.
+
+    A kernel cut at the PSF's (square, in pixels) stamp edge would not be round in the
+    sky frame for a rotated or sheared WCS.
+    """
+    half = 0.5 * np.hypot(*psf_shape) * dilation
+    return 2 * int(np.ceil(half)) + 1
+
+
+def _draw_symmetrized(psf, jacobian, row0, col0, dilation, size) -> np.ndarray:
     wcs = galsim_wcs(jacobian)
     psf_ii = galsim.InterpolatedImage(
         galsim.Image(psf, wcs=wcs), x_interpolant=X_INTERPOLANT,
@@ -171,7 +183,7 @@ def _draw_symmetrized(psf, jacobian, row0, col0, dilation) -> np.ndarray:
     )
     rotated = [psf_ii.rotate(a * galsim.degrees) for a in SYMMETRIZE_ANGLES_DEG]
     sym = galsim.Sum(rotated) / len(rotated)
-    out = galsim.Image(psf.shape[1], psf.shape[0], wcs=wcs)
+    out = galsim.Image(size, size, wcs=wcs)
     sym.dilate(dilation).withFlux(1.0).drawImage(image=out, method="no_pixel")
     arr = out.array.copy()
     return arr / arr.sum()
