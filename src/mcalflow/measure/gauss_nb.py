@@ -24,10 +24,12 @@ from numba import njit
 from mcalflow.measure import flags as F
 from mcalflow.measure.am_nb import admom_one
 from mcalflow.measure.model_nb import (
-    CHI2_MAX,
     any_good,
+    col_range,
     finalize,
     flux_s2n_one,
+    pixel_metric,
+    row_range,
     world_to_pixel,
 )
 from mcalflow.measure.result import (
@@ -49,7 +51,11 @@ MAX_G = 0.999  # |g| must stay below this (the shape derivative vanishes at |g| 
 NPAR = 6
 LAMBDA0 = 1e-3
 LAMBDA_MAX = 1e12
-CHI2_RESOLUTION = 1e-12  # relative chi2 decrease treated as zero
+# Gauss-Newton hands over to the Newton polish once its predicted chi2 decrease is
+# below this (relative): far below anything statistically meaningful
+CHI2_RESOLUTION = 1e-9
+POLISH_ITER = 6
+FD_STEP = 1e-7  # finite-difference step for the Hessian, in parameter scale units
 
 
 @njit(cache=True, nogil=True)
@@ -94,45 +100,69 @@ def _valid(p, Ku, Kuv, Kv, d):
 
 
 @njit(cache=True, nogil=True)
-def _chi2(image, weight, jac, row0, col0, p, Ku, Kuv, Kv, sig_T, want, H, b, d):
-    """chi2 (data + priors) at p; with ``want`` also fill H = J^T J and b = J^T r."""
+def _prior(p, sig_T):
+    """chi2 of the prior residuals at p."""
+    c = (p[2] * p[2] + p[3] * p[3]) / (SIGMA_G * SIGMA_G)
+    if p[4] < 0.0:
+        c += (p[4] / sig_T) ** 2
+    return c
+
+
+@njit(cache=True, nogil=True)
+def _row_model(jac, row0, col0, p, Ku, Kuv, Kv, d):
+    """Everything needed to evaluate the model: (ok, P, pixel metric, centre, amp)."""
     Tuu, Tuv, Tvv, ok = _valid(p, Ku, Kuv, Kv, d)
-    if not ok:
-        return math.inf
     det = Tuu * Tvv - Tuv * Tuv
-    Puu = Tvv / det
-    Pvv = Tuu / det
-    Puv = -Tuv / det
+    if not ok:
+        return False, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0
+    Q00, Q01, Q11, _ = pixel_metric(jac, Tuu, Tuv, Tvv)
+    dr, dc = world_to_pixel(jac, p[0], p[1])
     detj = abs(jac[0, 0] * jac[1, 1] - jac[0, 1] * jac[1, 0])
     norm = detj / (2.0 * math.pi * math.sqrt(det))
-    flux = p[5]
-    if want:
-        H[:, :] = 0.0
-        b[:] = 0.0
+    return (True, Tvv / det, -Tuv / det, Tuu / det, Q00, Q01, Q11, row0 + dr, col0 + dc,
+            norm, 0.0)
+
+
+@njit(cache=True, nogil=True)
+def _linearize(image, weight, jac, row0, col0, p, Ku, Kuv, Kv, sig_T, H, b, d, mod):
+    """Data term ``S = sum w m (m - 2 I)`` at p (chi2 = sum w I^2 + S + prior).
+
+    Also fills ``H = J^T J``, ``b = J^T r`` (prior included) and stores the model in
+    ``mod`` for the exact chi2 differences of :func:`_delta_chi2`.
+    """
+    ok, Puu, Puv, Pvv, Q00, Q01, Q11, rc, cc, norm, _ = _row_model(
+        jac, row0, col0, p, Ku, Kuv, Kv, d)
+    H[:, :] = 0.0
+    b[:] = 0.0
+    mod[:, :] = 0.0
     grad = np.empty(NPAR)
     j00, j01, j10, j11 = jac[0, 0], jac[0, 1], jac[1, 0], jac[1, 1]
     ny, nx = image.shape
-    chi2 = 0.0
-    for r in range(ny):
-        dr = r - row0
-        for c in range(nx):
+    flux = p[5]
+    S = 0.0
+    h = math.exp(-Q11)
+    r_lo, r_hi = row_range(Q00, Q01, Q11, rc, ny)
+    for r in range(r_lo, r_hi + 1):
+        dr = r - rc
+        c_lo, c_hi = col_range(Q00, Q01, Q11, dr, cc, nx)
+        if c_hi < c_lo:
+            continue
+        dc = c_lo - cc
+        # exp(-chi2 / 2) by recurrence along the row (chi2 is quadratic in dc)
+        f = math.exp(-0.5 * (Q00 * dr * dr + 2.0 * Q01 * dr * dc + Q11 * dc * dc))
+        g = math.exp(-0.5 * (Q11 * (2.0 * dc + 1.0) + 2.0 * Q01 * dr))
+        du = j00 * dr + j01 * dc
+        dv = j10 * dr + j11 * dc
+        for c in range(c_lo, c_hi + 1):
             w = weight[r, c]
-            if w <= 0.0:
-                continue
-            dc = c - col0
-            du = j00 * dr + j01 * dc - p[0]
-            dv = j10 * dr + j11 * dc - p[1]
-            au = Puu * du + Puv * dv
-            av = Puv * du + Pvv * dv
-            q = du * au + dv * av
-            if q >= CHI2_MAX:
-                chi2 += w * image[r, c] * image[r, c]
-                continue
-            m1 = norm * math.exp(-0.5 * q)
+            m1 = norm * f
             m = flux * m1
-            resid = image[r, c] - m
-            chi2 += w * resid * resid
-            if want:
+            mod[r, c] = m
+            if w > 0.0:
+                resid = image[r, c] - m
+                S += w * m * (m - 2.0 * image[r, c])
+                au = Puu * du + Puv * dv
+                av = Puv * du + Pvv * dv
                 # d log m / d(Cuu, Cuv, Cvv) of the total covariance
                 Lu = 0.5 * (au * au - Puu)
                 Luv = au * av - Puv
@@ -147,24 +177,58 @@ def _chi2(image, weight, jac, row0, col0, p, Ku, Kuv, Kv, sig_T, want, H, b, d):
                     b[i] += wg * resid
                     for j in range(i, NPAR):
                         H[i, j] += wg * grad[j]
+            f *= g
+            g *= h
+            du += j01
+            dv += j11
     # priors as extra residuals r = -(x / sigma), dr/dx = 1 / sigma
     ig2 = 1.0 / (SIGMA_G * SIGMA_G)
-    chi2 += (p[2] * p[2] + p[3] * p[3]) * ig2
-    floor = p[4] < 0.0
-    if floor:
-        chi2 += (p[4] / sig_T) ** 2
-    if want:
-        H[2, 2] += ig2
-        H[3, 3] += ig2
-        b[2] -= p[2] * ig2
-        b[3] -= p[3] * ig2
-        if floor:
-            H[4, 4] += 1.0 / (sig_T * sig_T)
-            b[4] -= p[4] / (sig_T * sig_T)
-        for i in range(NPAR):
-            for j in range(i):
-                H[i, j] = H[j, i]
-    return chi2
+    H[2, 2] += ig2
+    H[3, 3] += ig2
+    b[2] -= p[2] * ig2
+    b[3] -= p[3] * ig2
+    if p[4] < 0.0:
+        H[4, 4] += 1.0 / (sig_T * sig_T)
+        b[4] -= p[4] / (sig_T * sig_T)
+    for i in range(NPAR):
+        for j in range(i):
+            H[i, j] = H[j, i]
+    return S
+
+
+@njit(cache=True, nogil=True)
+def _delta_chi2(image, weight, jac, row0, col0, p, Ku, Kuv, Kv, sig_T, p_old, d, mod):
+    """chi2(p) - chi2(p_old), summed term by term so it stays exact near the optimum.
+
+    Per pixel ``(I - m)^2 - (I - m_old)^2 = (m_old - m)(2 I - m_old - m)``; ``mod``
+    holds m_old (zero outside its ellipse). Returns inf outside the allowed domain.
+    """
+    ok, Puu, Puv, Pvv, Q00, Q01, Q11, rc, cc, norm, _ = _row_model(
+        jac, row0, col0, p, Ku, Kuv, Kv, d)
+    if not ok:
+        return math.inf
+    ny, nx = image.shape
+    amp = p[5] * norm
+    h = math.exp(-Q11)
+    delta = 0.0
+    for r in range(ny):
+        dr = r - rc
+        c_lo, c_hi = col_range(Q00, Q01, Q11, dr, cc, nx)
+        if c_hi >= c_lo:
+            dc = c_lo - cc
+            f = math.exp(-0.5 * (Q00 * dr * dr + 2.0 * Q01 * dr * dc + Q11 * dc * dc))
+            g = math.exp(-0.5 * (Q11 * (2.0 * dc + 1.0) + 2.0 * Q01 * dr))
+        for c in range(nx):
+            w = weight[r, c]
+            m = 0.0
+            if c_lo <= c <= c_hi:
+                m = amp * f
+                f *= g
+                g *= h
+            mo = mod[r, c]
+            if w > 0.0 and (m != 0.0 or mo != 0.0):
+                delta += w * (mo - m) * (2.0 * image[r, c] - mo - m)
+    return delta + _prior(p, sig_T) - _prior(p_old, sig_T)
 
 
 @njit(cache=True, nogil=True)
@@ -215,6 +279,50 @@ def _small_step(dp, p, Tk, tol):
         and abs(dp[4]) <= tol * Ttot
         and abs(dp[5]) <= tol * abs(p[5])
     )
+
+
+@njit(cache=True, nogil=True)
+def _polish(image, weight, jac, row0, col0, p, Ku, Kuv, Kv, sig_T, Tk, tol, d, mod):
+    """Newton steps with the full Hessian, from finite differences of the gradient.
+
+    Gauss-Newton converges only linearly when the residuals are not small (noise, a
+    non-Gaussian object), which is too slow for the 1e-9 parameter tolerance; the full
+    Hessian ``-db/dp`` includes the residual-curvature term and converges
+    quadratically near the optimum. Returns False (p unchanged) if it does not settle.
+    """
+    H = np.empty((NPAR, NPAR))
+    Hn = np.empty((NPAR, NPAR))
+    b = np.empty(NPAR)
+    bk = np.empty(NPAR)
+    dp = np.empty(NPAR)
+    q = p.copy()
+    pk = p.copy()
+    Ttot = abs(p[4]) + Tk
+    scale = np.array([math.sqrt(0.5 * Ttot), math.sqrt(0.5 * Ttot), 1.0, 1.0, Ttot,
+                      abs(p[5])])
+    for _ in range(POLISH_ITER):
+        _linearize(image, weight, jac, row0, col0, q, Ku, Kuv, Kv, sig_T, H, b, d, mod)
+        for k in range(NPAR):
+            eps = FD_STEP * scale[k]
+            pk[:] = q
+            pk[k] += eps
+            if not _valid(pk, Ku, Kuv, Kv, d)[3]:
+                return False
+            _linearize(image, weight, jac, row0, col0, pk, Ku, Kuv, Kv, sig_T, H, bk, d, mod)
+            for i in range(NPAR):
+                Hn[i, k] = -(bk[i] - b[i]) / eps
+        for i in range(NPAR):
+            for j in range(i):
+                Hn[i, j] = Hn[j, i] = 0.5 * (Hn[i, j] + Hn[j, i])
+        if not _solve(Hn, b, dp) or np.dot(b, dp) < 0.0:  # not a descent direction
+            return False
+        q += dp
+        if not _valid(q, Ku, Kuv, Kv, d)[3]:
+            return False
+        if _small_step(dp, q, Tk, tol):
+            p[:] = q
+            return True
+    return False
 
 
 @njit(cache=True, nogil=True)
@@ -288,24 +396,34 @@ def gauss_one(image, weight, jac, row0, col0, Ku, Kuv, Kv, guess, maxiter, tol, 
     T_scale = Tk if Tk > 0.0 else max(T_am, abs(p[4]))
     sig_T = T_FLOOR_FRAC * T_scale
 
+    ny, nx = image.shape
+    const = 0.0  # sum w I^2, so that chi2 = const + S + prior
+    for r in range(ny):
+        for c in range(nx):
+            if weight[r, c] > 0.0:
+                const += weight[r, c] * image[r, c] * image[r, c]
     H = np.zeros((NPAR, NPAR))
     b = np.zeros(NPAR)
     A = np.zeros((NPAR, NPAR))
     dp = np.zeros(NPAR)
     trial = np.zeros(NPAR)
+    mod = np.zeros((ny, nx))
     lam = LAMBDA0
     flag = F.MAXIT
     for _ in range(maxiter):
-        chi2 = _chi2(image, weight, jac, row0, col0, p, Ku, Kuv, Kv, sig_T, True, H, b, d)
-        # convergence test on the undamped Gauss-Newton step: near the optimum chi2
-        # changes are below rounding, so step sizes decide, or a predicted decrease
-        # (b.dp / 2) that chi2 cannot resolve and that is statistically meaningless
+        chi2 = const + _prior(p, sig_T) + _linearize(
+            image, weight, jac, row0, col0, p, Ku, Kuv, Kv, sig_T, H, b, d, mod)
+        # convergence test on the undamped Gauss-Newton step: its size, or a predicted
+        # chi2 decrease (b.dp / 2) too small to mean anything statistically
         if _solve(H, b, dp) and (
-            _small_step(dp, p, Tk, tol) or 0.5 * np.dot(b, dp) <= CHI2_RESOLUTION * max(chi2, 1.0)
+            _small_step(dp, p, Tk, tol)
+            or 0.5 * np.dot(b, dp) <= CHI2_RESOLUTION * max(chi2, 1.0)
         ):
             trial[:] = p + dp
             if _valid(trial, Ku, Kuv, Kv, d)[3]:
                 p[:] = trial
+            if not _small_step(dp, p, Tk, tol):
+                _polish(image, weight, jac, row0, col0, p, Ku, Kuv, Kv, sig_T, Tk, tol, d, mod)
             flag = 0
             break
         accepted = False
@@ -315,9 +433,9 @@ def gauss_one(image, weight, jac, row0, col0, Ku, Kuv, Kv, guess, maxiter, tol, 
                 A[i, i] += lam * max(H[i, i], 1e-12)
             if _solve(A, b, dp):
                 trial[:] = p + dp
-                c2 = _chi2(image, weight, jac, row0, col0, trial, Ku, Kuv, Kv, sig_T,
-                           False, H, b, d)
-                if c2 <= chi2:
+                dchi2 = _delta_chi2(image, weight, jac, row0, col0, trial, Ku, Kuv, Kv, sig_T,
+                                    p, d, mod)
+                if dchi2 <= 0.0:
                     accepted = True
                     lam = max(0.1 * lam, 1e-10)
                     p[:] = trial
