@@ -344,3 +344,44 @@ def test_sheared_by_galsim(g):
     assert fit["e1"][0] == pytest.approx(g[0], abs=1e-6)
     assert fit["e2"][0] == pytest.approx(g[1], abs=1e-6)
     assert fit["T"][0] == pytest.approx(2 * sigma**2 / math.sqrt(1 - shear.e**2), rel=1e-6)
+
+
+def _noisy_exponentials(n=40, seed=3):
+    """Exponential discs convolved with a Moffat PSF, S/N ~ 20-100, and the PSF moments."""
+    rng = np.random.default_rng(seed)
+    psf = galsim.Moffat(beta=2.5, fwhm=0.9)
+    ims = []
+    for _ in range(n):
+        gal = galsim.Exponential(half_light_radius=rng.uniform(0.3, 0.8), flux=1.0)
+        gal = gal.shear(g1=rng.uniform(-0.3, 0.3), g2=rng.uniform(-0.3, 0.3))
+        obj = galsim.Convolve(gal, psf).shift(*rng.uniform(-0.2, 0.2, 2))
+        ims.append(obj.drawImage(nx=48, ny=48, scale=SCALE).array * rng.uniform(150, 600))
+    ims = np.array(ims) + rng.normal(size=(n, 48, 48))
+    pim = psf.drawImage(nx=48, ny=48, scale=SCALE).array[None]
+    pm = admom(pim, np.ones_like(pim), J_PLAIN, [23.5], [23.5])
+    assert pm["flags"][0] == 0
+    return ims, (pm["Irr"][0], pm["Irc"][0], pm["Icc"][0])
+
+
+def test_converged_results_do_not_depend_on_the_start():
+    # metacal differences shapes at the 1e-2 level and needs them to ~1e-5: the fixed
+    # point / optimum must be reached, not approximately approached from the start
+    ims, K = _noisy_exponentials()
+    n = len(ims)
+    w = np.ones_like(ims)
+    r0 = np.full(n, 23.5)
+    a = admom(ims, w, J_PLAIN, r0, r0)
+    b = admom(ims, w, J_PLAIN, r0 + 0.6, r0 - 0.4, T_guess=1.5, accelerate=False)
+    ok = (a["flags"] == 0) & (b["flags"] == 0)
+    assert ok.mean() > 0.95
+    for key in ("e1", "e2", "T", "row", "col"):
+        np.testing.assert_allclose(a[key][ok], b[key][ok], rtol=1e-7, atol=1e-7)
+
+    g = fit_gauss(ims, w, J_PLAIN, r0, r0, *K)
+    guess = np.stack([g["row"] + 0.3, g["col"] - 0.2, 0.5 * g["e1"], -0.5 * g["e2"],
+                      1.3 * g["T"] + 0.05, 0.8 * g["flux"]], axis=1)
+    h = fit_gauss(ims, w, J_PLAIN, r0, r0, *K, guess=guess)
+    ok = (g["flags"] == 0) & (h["flags"] == 0)
+    assert ok.mean() > 0.95
+    for key in ("e1", "e2", "T", "row", "col", "flux"):
+        np.testing.assert_allclose(g[key][ok], h[key][ok], rtol=1e-9, atol=1e-9)
