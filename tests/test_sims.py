@@ -273,3 +273,23 @@ def test_toy_model_nonlinearity_m_zero_alpha_one():
     assert salpha < 0.1, "toy test not decisive"
     assert abs(m0) < 4 * sm + 2e-5
     assert abs(alpha - 1) < 0.3
+
+
+def test_toy_run_writes_members_and_sim_json(tmp_path):
+    import pyarrow.parquet as pq
+
+    from mcalflow.schema import catalog_schema
+    from mcalflow.sims.design import SimDescription
+    from mcalflow.sims.toy_run import run_toy
+
+    run_toy(tmp_path, 1000, (0.04, 0.0), seed=3, paired=True, rotate=True)
+    desc = SimDescription.read(tmp_path / "sim.json")
+    assert [m.name for m in desc.members] == ["plus", "minus", "plus_rot", "minus_rot"]
+    tabs = {m.name: pq.read_table(tmp_path / desc.files[m.name]) for m in desc.members}
+    assert tabs["plus"].schema.names == catalog_schema().names
+    # same noise in +g and -g; rotated members have the negated intrinsic shape
+    e = {k: t.column("e1_noshear").to_numpy() for k, t in tabs.items()}
+    np.testing.assert_allclose(np.mean(e["plus"] - e["minus"]), 2 * 0.6 * 0.04, rtol=0.05)
+    truth = pd.read_parquet(tmp_path / "truth.parquet")
+    assert np.corrcoef(e["plus"] - e["plus_rot"], truth["e1"])[0, 1] > 0.95
+    np.testing.assert_array_equal(tabs["plus"].column("id"), tabs["minus_rot"].column("id"))

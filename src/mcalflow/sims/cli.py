@@ -62,7 +62,8 @@ def _image_args(p: argparse.ArgumentParser, shear_default) -> None:
     p.add_argument("--flux-scale", type=float, default=DEFAULT_FLUX_SCALE)
     p.add_argument("--patch-size", type=int, default=1, help="galaxies per jackknife patch")
     p.add_argument("--workers", type=int, default=1, help="processes (1: synchronous)")
-    p.add_argument("--chunk-size", type=int, default=200, help="objects per task")
+    p.add_argument("--chunk-size", type=int, default=None,
+                   help="objects per task (default: ~8 tasks per worker, 10..500)")
     p.add_argument("--zarr", action="store_true", help="also write <member>.zarr stores")
     p.add_argument("--f4", action="store_true", help="store pixels as float32")
     p.add_argument("--overwrite", action="store_true")

@@ -65,9 +65,15 @@ def _chunks(n: int, size: int) -> list[tuple[int, int]]:
     return [(s, min(s + size, n)) for s in range(0, n, size)]
 
 
-def generate(cfg: SimConfig, tmpdir: str | Path, workers: int = 1, chunk_size: int = 100,
-             progress: bool = True) -> list[dict]:
+def auto_chunk_size(n: int, workers: int) -> int:
+    """About 8 tasks per worker (load balance), 10..500 objects each (overhead, memory)."""
+    return int(max(10, min(500, -(-n // (8 * max(workers, 1))))))
+
+
+def generate(cfg: SimConfig, tmpdir: str | Path, workers: int = 1,
+             chunk_size: int | None = None, progress: bool = True) -> list[dict]:
     """Render every chunk in parallel; results sorted by start index."""
+    chunk_size = chunk_size or auto_chunk_size(cfg.n, workers)
     ranges = _chunks(cfg.n, chunk_size)
     bag = db.from_sequence(ranges, npartitions=max(len(ranges), 1))
     bag = bag.map(_render_range_task, cfg, str(tmpdir))
@@ -118,7 +124,7 @@ def truth_table(cfg: SimConfig, results: list[dict]) -> pd.DataFrame:
     return pd.concat(frames, ignore_index=True)
 
 
-def run_sim(cfg: SimConfig, out: str | Path, workers: int = 1, chunk_size: int = 100,
+def run_sim(cfg: SimConfig, out: str | Path, workers: int = 1, chunk_size: int | None = None,
             zarr: bool = False, overwrite: bool = False, progress: bool = True,
             pixel_dtype: str = "f8") -> SimDescription:
     """Generate a simulation into ``out``: MEDS per member, truth.parquet, sim.json.
