@@ -60,8 +60,9 @@ def _bounded_reduction(nchunk, size, npatch):
     tracemalloc.start()
     try:
         sums = aggregate(
-            perpartition(synthetic_catalog(size, seed=k, npatch=npatch), CUTS, patch="patch",
-                         npatch=npatch)
+            perpartition(
+                synthetic_catalog(size, seed=k, npatch=npatch), CUTS, patch="patch", npatch=npatch
+            )
             for k in range(nchunk)
         )
         peak = tracemalloc.get_traced_memory()[1]
@@ -87,8 +88,9 @@ def test_bounded_memory_1e6_rows_1e3_patches():
     # memory follows the chunk, not the catalog (the catalog is 10 chunks)
     assert peak < 4 * _chunk_bytes(size, npatch), peak
     # the sums are O(patches): same size for 1e3 rows as for 1e6
-    small = ShearSums.from_table(synthetic_catalog(1000, npatch=npatch), CUTS, patch="patch",
-                                 npatch=npatch)
+    small = ShearSums.from_table(
+        synthetic_catalog(1000, npatch=npatch), CUTS, patch="patch", npatch=npatch
+    )
     assert small.nbytes == sums.nbytes < 2_000_000
 
 
@@ -99,8 +101,12 @@ def test_bounded_memory_1e7_rows_1e3_patches():
     assert peak < 4 * _chunk_bytes(size, npatch), peak
     # the same rows reduced with another batching and order
     other = aggregate(
-        perpartition(list(chunked(synthetic_catalog(size, seed=k, npatch=npatch), 120_000)),
-                     CUTS, patch="patch", npatch=npatch)
+        perpartition(
+            list(chunked(synthetic_catalog(size, seed=k, npatch=npatch), 120_000)),
+            CUTS,
+            patch="patch",
+            npatch=npatch,
+        )
         for k in reversed(range(nchunk))
     )
     assert_same(sums, other)

@@ -22,12 +22,16 @@ def brute_force(cat, threshold, rows=None):
 
     e = mean("noshear", sel("noshear"))
     R = np.column_stack(
-        [(mean(p, sel("noshear")) - mean(m, sel("noshear"))) / (2 * STEP) for p, m in
-         (("1p", "1m"), ("2p", "2m"))]
+        [
+            (mean(p, sel("noshear")) - mean(m, sel("noshear"))) / (2 * STEP)
+            for p, m in (("1p", "1m"), ("2p", "2m"))
+        ]
     )
     RS = np.column_stack(
-        [(mean("noshear", sel(p)) - mean("noshear", sel(m))) / (2 * STEP) for p, m in
-         (("1p", "1m"), ("2p", "2m"))]
+        [
+            (mean("noshear", sel(p)) - mean("noshear", sel(m))) / (2 * STEP)
+            for p, m in (("1p", "1m"), ("2p", "2m"))
+        ]
     )
     return e, R, RS, np.linalg.solve(R + RS, e)
 
@@ -39,8 +43,9 @@ def test_estimate_matches_brute_force_and_jackknife():
     e, R, RS, g = brute_force(cat, 15)
     np.testing.assert_allclose([row.e1, row.e2], e, rtol=1e-10)
     np.testing.assert_allclose([[row.R11, row.R12], [row.R21, row.R22]], R, rtol=1e-9)
-    np.testing.assert_allclose([[row.RS11, row.RS12], [row.RS21, row.RS22]], RS, rtol=1e-9,
-                               atol=1e-12)
+    np.testing.assert_allclose(
+        [[row.RS11, row.RS12], [row.RS21, row.RS22]], RS, rtol=1e-9, atol=1e-12
+    )
     np.testing.assert_allclose([row.g1, row.g2], g, rtol=1e-9)
     assert row.N == (cat["s2n_noshear"] > 15).sum()
     # jackknife: recompute gamma without each patch from the table itself
@@ -48,8 +53,9 @@ def test_estimate_matches_brute_force_and_jackknife():
     k = len(loo)
     var = (k - 1) / k * ((loo - loo.mean(0)) ** 2).sum(0)
     np.testing.assert_allclose([row.g1_err, row.g2_err], np.sqrt(var), rtol=1e-8)
-    np.testing.assert_allclose(jackknife_cov(loo), (k - 1) / k * np.cov(loo.T, ddof=0) * k,
-                               rtol=1e-10)
+    np.testing.assert_allclose(
+        jackknife_cov(loo), (k - 1) / k * np.cov(loo.T, ddof=0) * k, rtol=1e-10
+    )
     # without R_S the shear uses R alone
     row0 = s.estimate(correct_selection=False).loc["s2n > 15"]
     np.testing.assert_allclose([row0.g1, row0.g2], np.linalg.solve(R, e), rtol=1e-9)

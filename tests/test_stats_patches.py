@@ -28,8 +28,9 @@ def test_centres_independent_of_row_order(sky):
     np.testing.assert_array_equal(c1, c2)
     # assignment is per row: splitting into partitions changes nothing
     whole = assign_patches(ra, dec, c1)
-    parts = np.concatenate([assign_patches(ra[s], dec[s], c1)
-                            for s in np.array_split(np.arange(len(ra)), 7)])
+    parts = np.concatenate(
+        [assign_patches(ra[s], dec[s], c1) for s in np.array_split(np.arange(len(ra)), 7)]
+    )
     np.testing.assert_array_equal(whole, parts)
 
 

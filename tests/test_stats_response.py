@@ -21,10 +21,12 @@ def mean_response(cat, threshold, rows=None):
         return np.array([cat[f"e1_{q}"][mask].mean(), cat[f"e2_{q}"][mask].mean()])
 
     pairs = (("1p", "1m"), ("2p", "2m"))
-    R = np.column_stack([(mean(p, sel("noshear")) - mean(m, sel("noshear"))) / (2 * STEP)
-                         for p, m in pairs])
-    RS = np.column_stack([(mean("noshear", sel(p)) - mean("noshear", sel(m))) / (2 * STEP)
-                          for p, m in pairs])
+    R = np.column_stack(
+        [(mean(p, sel("noshear")) - mean(m, sel("noshear"))) / (2 * STEP) for p, m in pairs]
+    )
+    RS = np.column_stack(
+        [(mean("noshear", sel(p)) - mean("noshear", sel(m))) / (2 * STEP) for p, m in pairs]
+    )
     return R + RS
 
 
@@ -40,11 +42,14 @@ def test_two_point_response_brute_force():
     np.testing.assert_allclose(res.RR, np.outer(np.diag(ra), np.diag(rb)), rtol=1e-9)
     np.testing.assert_allclose(res.RR_scalar, np.trace(ra) * np.trace(rb) / 4, rtol=1e-9)
     # jackknife over the union of patches, dropping patch k from both samples
-    samples = np.array([
-        np.trace(mean_response(a, 10, a["patch"] != k)) * np.trace(
-            mean_response(b, 15, b["patch"] != k)) / 4
-        for k in range(10)
-    ])
+    samples = np.array(
+        [
+            np.trace(mean_response(a, 10, a["patch"] != k))
+            * np.trace(mean_response(b, 15, b["patch"] != k))
+            / 4
+            for k in range(10)
+        ]
+    )
     var = 9 / 10 * ((samples - samples.mean()) ** 2).sum()
     np.testing.assert_allclose(res.RR_scalar_err, np.sqrt(var), rtol=1e-8)
     assert res.npatch == 10

@@ -124,27 +124,43 @@ class ShearSums:
         nc, nt = len(cutlist), len(TYPES)
         tv = {v: np.zeros((nbin, nc, nt)) for v in _TYPE_VARS}
         cv = {v: np.zeros((nbin, nc, nt, 2)) for v in _COMP_VARS}
+        # selection sums share their summands across types, only the masks differ:
+        # bin by (patch, 5-bit code of the type masks) once, then add the codes with
+        # bit t set -- one bincount per quantity instead of one per quantity and type
+        ncode = 1 << nt
+        has_bit = (np.arange(ncode)[:, None] >> np.arange(nt)[None, :]) & 1  # [code, type]
+        sel_q = {"n": w_ns, "nobj": ok_ns_f, "w2": w2_ns}
+        sel_c = {"e_sel": (we1_ns, we2_ns), "ee_sel": (wee1_ns, wee2_ns)}
         masks_ns = []
         for ic, cut in enumerate(cutlist):
             masks = {t: None if cut.is_all else cut.evaluate(cols, t) for t in TYPES}
-            masks_ns.append(masks["noshear"])
+            mns = masks["noshear"]
+            masks_ns.append(mns)
+            code = np.full(nrows, ncode - 1, dtype=np.intp)
+            if not cut.is_all:
+                code[:] = 0
+                for it, t in enumerate(TYPES):
+                    code |= masks[t].astype(np.intp) << it
+            key = index * ncode + code
+
+            def by_type(x, key=key):
+                b = np.bincount(key, weights=x, minlength=nbin * ncode)[: nbin * ncode]
+                return b.reshape(nbin, ncode) @ has_bit  # [bin, type]
+
+            for v, x in sel_q.items():
+                tv[v][:, ic] = by_type(x)
+            for v, (x1, x2) in sel_c.items():
+                cv[v][:, ic] = np.stack([by_type(x1), by_type(x2)], -1)
+            # response sums: type t's shapes, all under the noshear mask
+            key_ns = index * 2 + (1 if mns is None else mns)
+
+            def passing(x, key_ns=key_ns):
+                return np.bincount(key_ns, weights=x, minlength=2 * nbin)[1 : 2 * nbin : 2]
+
             for it, t in enumerate(TYPES):
-                m = masks[t]
-
-                def sel(x, m=m):
-                    return total(x if m is None else x * m)
-
-                tv["n"][:, ic, it] = sel(w_ns)
-                tv["nobj"][:, ic, it] = sel(ok_ns_f)
-                tv["w2"][:, ic, it] = sel(w2_ns)
-                cv["e_sel"][:, ic, it] = np.stack([sel(we1_ns), sel(we2_ns)], -1)
-                cv["ee_sel"][:, ic, it] = np.stack([sel(wee1_ns), sel(wee2_ns)], -1)
                 _, wt, we1, we2 = shapes[t]
-                mns = masks["noshear"]
-                tv["n_resp"][:, ic, it] = total(wt if mns is None else wt * mns)
-                cv["e_resp"][:, ic, it] = np.stack(
-                    [total(x if mns is None else x * mns) for x in (we1, we2)], -1
-                )
+                tv["n_resp"][:, ic, it] = passing(wt)
+                cv["e_resp"][:, ic, it] = np.stack([passing(we1), passing(we2)], -1)
 
         data = {}
         for v, arr in tv.items():

@@ -55,14 +55,11 @@ def as_columns(table) -> Columns:
 
 
 def _arrow_to_numpy(col) -> np.ndarray:
-    # nulls become NaN (float) so they fail every comparison and are non-finite
+    """Arrow (Chunked)Array to numpy; nulls become NaN so they fail every comparison."""
     if col.null_count:
         import pyarrow.compute as pc
 
-        col = pc.cast(col, "float64")
-        return (
-            col.to_numpy(zero_copy_only=False)
-            if hasattr(col, "chunks") is False
-            else (col.to_numpy())
-        )
-    return col.to_numpy() if hasattr(col, "chunks") else col.to_numpy(zero_copy_only=False)
+        col = pc.cast(col, "float64").fill_null(np.nan)
+    return np.asarray(
+        col.to_numpy(zero_copy_only=False) if hasattr(col, "buffers") else col.to_numpy()
+    )
