@@ -33,6 +33,9 @@ from mcalflow.measure import flags as F
 from mcalflow.metacal.wcs import center_offset, galsim_wcs
 
 SYMMETRIZE_ANGLES_DEG = tuple(range(0, 360, 30))
+#: largest ``1 + 2(d - 1)``: d = sqrt(lambda_max / (T/2)) <= sqrt(2). The symmetrized
+#: kernel grid is sized for it so an object's kernel never depends on its batch.
+MAX_DILATION = 2.0 * np.sqrt(2.0) - 1.0
 GAUSS_KERNEL_FLOOR = 1e-2
 #: x interpolant for every InterpolatedImage of data (image, PSF, kernel, noise)
 X_INTERPOLANT = "lanczos15"
@@ -128,7 +131,7 @@ def make_kernels(
         sigma = np.array([_gauss_sigma(psf[i], jacobian[i]) for i in range(n)]) * grow
     elif kind == "symmetrize":
         sigma = np.full(n, np.nan)
-        size = _symmetrized_size(psf.shape[1:], np.nanmax(dilation * grow, initial=1.0))
+        size = _symmetrized_size(psf.shape[1:], MAX_DILATION * grow)
         image = np.zeros((n, size, size))
         for i in range(n):
             if flags[i] == 0:
