@@ -293,3 +293,24 @@ def test_toy_run_writes_members_and_sim_json(tmp_path):
     truth = pd.read_parquet(tmp_path / "truth.parquet")
     assert np.corrcoef(e["plus"] - e["plus_rot"], truth["e1"])[0, 1] > 0.95
     np.testing.assert_array_equal(tabs["plus"].column("id"), tabs["minus_rot"].column("id"))
+
+
+@needs_data
+def test_truth_shear_has_the_sign_measured_in_the_meds_sky_frame(tmp_path):
+    pytest.importorskip("mcalflow.measure.am")
+    from mcalflow.io.meds import MEDSFile
+    from mcalflow.measure.am import admom
+    from mcalflow.sims.runner import run_sim
+
+    g = (0.04, -0.03)
+    cfg = SimConfig(n=30, seed=4, shear=g, paired=True, noise_sigma=0.0, knots=False)
+    run_sim(cfg, tmp_path, progress=False)
+    res = {}
+    for name in ("plus", "minus"):
+        b = MEDSFile(tmp_path / f"{name}.fits").read_batch(0, cfg.n)
+        res[name] = admom(b.image, b.weight, b.jacobian, b.row0, b.col0)
+    ok = (res["plus"]["flags"] == 0) & (res["minus"]["flags"] == 0)
+    assert ok.mean() > 0.9
+    de = [np.mean(res["plus"][k][ok] - res["minus"][k][ok]) / 2 for k in ("e1", "e2")]
+    assert de[0] > 0 and de[1] < 0
+    assert de[0] / de[1] == pytest.approx(g[0] / g[1], rel=0.3)
