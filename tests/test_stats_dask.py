@@ -55,6 +55,30 @@ def test_reduce_parquet(cat, tmp_path):
         reduce_parquet(tmp_path, ["mfrac < 0.1 & psf_e1 > 0"], patch="patch")
 
 
+def test_reduce_parquet_reads_only_needed_columns(cat, tmp_path, monkeypatch):
+    import pyarrow.dataset as pads
+
+    extra = dict(cat, psf_e1=np.zeros(len(cat["id"])), name=np.array(["x"] * len(cat["id"])))
+    pq.write_table(pa.table(extra), tmp_path / "cat.parquet")
+    seen = []
+    original = pads.dataset
+
+    class Spy:
+        def __init__(self, ds):
+            self.schema = ds.schema
+            self._ds = ds
+
+        def to_batches(self, **kwargs):
+            seen.append(kwargs.get("columns"))
+            return self._ds.to_batches(**kwargs)
+
+    monkeypatch.setattr(pads, "dataset", lambda *a, **k: Spy(original(*a, **k)))
+    reduce_parquet(tmp_path, ["s2n > 10 & psf_T < 1"], patch="patch", batch_size=10_000)
+    cols = set(seen[0])
+    assert "psf_T" in cols and "s2n_2m" in cols and "e2_1p" in cols and "patch" in cols
+    assert not cols & {"psf_e1", "name", "T_noshear", "flux_1p", "w", "id"}
+
+
 def _bounded_reduction(nchunk, size, npatch):
     """Reduce nchunk generated chunks one at a time; returns sums and traced peak bytes."""
     tracemalloc.start()

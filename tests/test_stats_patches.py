@@ -8,6 +8,7 @@ from mcalflow.stats.patches import (
     fit_patch_centers,
     patches_from_groups,
     radec_to_xyz,
+    sample_positions,
 )
 
 
@@ -64,3 +65,12 @@ def test_groups():
     assert not np.array_equal(patches_from_groups(g, 7, "hash"), g % 7)
     with pytest.raises(ValueError):
         patches_from_groups(g, 7, "other")
+
+
+def test_fit_from_partition_samples_equals_whole(sky):
+    ra, dec = sky
+    whole = fit_patch_centers(ra, dec, 20, max_sample=5000)
+    parts = [sample_positions(ra[s], dec[s], 5000) for s in np.array_split(np.arange(len(ra)), 5)]
+    sub_ra = np.concatenate([p[0] for p in parts])
+    sub_dec = np.concatenate([p[1] for p in parts])
+    np.testing.assert_array_equal(fit_patch_centers(sub_ra, sub_dec, 20, max_sample=5000), whole)

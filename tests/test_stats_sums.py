@@ -91,16 +91,22 @@ def test_nan_never_poisons():
     seed=st.integers(0, 2**16),
     nparts=st.integers(1, 8),
     weighted=st.booleans(),
+    paired=st.booleans(),
 )
-def test_merge_equals_whole(seed, nparts, weighted):
+def test_merge_equals_whole(seed, nparts, weighted, paired):
     cat = _cat(n=600, seed=seed, nan_fraction=0.1, npatch=9)
     rng = np.random.default_rng(seed)
     part = rng.integers(0, nparts, len(cat["id"]))
-    weight = "w" if weighted else None
-    whole = ShearSums.from_table(cat, CUTS, patch="patch", weight=weight)
+    cat["half"] = rng.choice(["plus", "minus"], len(cat["id"]))
+    cat["z"] = rng.uniform(0, 2, len(cat["id"]))
+    kw = dict(patch="patch", weight="w" if weighted else None)
+    if paired:
+        kw.update(half="half")
+    else:
+        kw.update(assoc=["z", "psf_T"])
+    whole = ShearSums.from_table(cat, CUTS, **kw)
     pieces = [
-        ShearSums.from_table(_subset(cat, part == k), CUTS, patch="patch", weight=weight)
-        for k in rng.permutation(nparts)
+        ShearSums.from_table(_subset(cat, part == k), CUTS, **kw) for k in rng.permutation(nparts)
     ]
     merged = sum(pieces)
     assert_sums_close(merged, whole)

@@ -2,7 +2,8 @@
 
 Real skies: K compact, roughly equal-area regions from k-means on unit vectors.
 The centres are fitted once (:func:`fit_patch_centers`) on a subsample chosen by a
-hash of each object's coordinates (not by row position), sorted by that hash, with
+hash of each object's coordinates (:func:`sample_positions`, not by row position),
+sorted by that hash, with
 k-means++ seeded from a fixed seed, so the centres depend only on the *set* of
 positions, never on row order or partitioning. Objects are then assigned to the
 nearest centre (:func:`assign_patches`), a pure per-row function that every Dask
@@ -46,6 +47,21 @@ def _position_hash(ra, dec) -> np.ndarray:
     return splitmix64(splitmix64(bits_ra) ^ bits_dec)
 
 
+def sample_positions(ra, dec, max_sample: int = 200_000) -> tuple[np.ndarray, np.ndarray]:
+    """The ``max_sample`` finite positions with the smallest coordinate hash.
+
+    A function of the set of positions only. For a partitioned catalog, take this
+    sample in every partition, concatenate, and fit: the result is the same as
+    fitting the whole catalog (the global sample is contained in the union).
+    """
+    ra = np.asarray(ra, dtype=np.float64)
+    dec = np.asarray(dec, dtype=np.float64)
+    ok = np.isfinite(ra) & np.isfinite(dec)
+    ra, dec = ra[ok], dec[ok]
+    order = np.lexsort((dec, ra, _position_hash(ra, dec)))[:max_sample]  # ties: position
+    return ra[order], dec[order]
+
+
 def fit_patch_centers(
     ra, dec, npatch: int, max_sample: int = 200_000, niter: int = 50, seed: int = 0
 ) -> np.ndarray:
@@ -71,14 +87,7 @@ def fit_patch_centers(
         Unit-vector centres, ordered by declination then right ascension so patch
         numbers are stable.
     """
-    ra = np.asarray(ra, dtype=np.float64)
-    dec = np.asarray(dec, dtype=np.float64)
-    ok = np.isfinite(ra) & np.isfinite(dec)
-    ra, dec = ra[ok], dec[ok]
-    h = _position_hash(ra, dec)
-    order = np.lexsort((dec, ra, h))  # ties in the hash broken by position
-    order = order[:max_sample]
-    xyz = radec_to_xyz(ra[order], dec[order])
+    xyz = radec_to_xyz(*sample_positions(ra, dec, max_sample))
     if len(xyz) < npatch:
         raise ValueError(f"need at least npatch={npatch} positions (got {len(xyz)})")
     centers = _kmeanspp(xyz, npatch, np.random.default_rng(seed))
