@@ -55,6 +55,7 @@ LAMBDA_MAX = 1e12
 # below this (relative): far below anything statistically meaningful
 CHI2_RESOLUTION = 1e-9
 POLISH_ITER = 6
+POLISH_START = 0.1  # predicted GN chi2 decrease below which Newton polishing starts
 FD_STEP = 1e-7  # finite-difference step for the Hessian, in parameter scale units
 
 
@@ -409,23 +410,36 @@ def gauss_one(image, weight, jac, row0, col0, Ku, Kuv, Kv, guess, maxiter, tol, 
     trial = np.zeros(NPAR)
     mod = np.zeros((ny, nx))
     lam = LAMBDA0
+    polish_at = POLISH_START
     flag = F.MAXIT
     for _ in range(maxiter):
         chi2 = const + _prior(p, sig_T) + _linearize(
             image, weight, jac, row0, col0, p, Ku, Kuv, Kv, sig_T, H, b, d, mod)
         # convergence test on the undamped Gauss-Newton step: its size, or a predicted
         # chi2 decrease (b.dp / 2) too small to mean anything statistically
-        if _solve(H, b, dp) and (
-            _small_step(dp, p, Tk, tol)
-            or 0.5 * np.dot(b, dp) <= CHI2_RESOLUTION * max(chi2, 1.0)
-        ):
-            trial[:] = p + dp
-            if _valid(trial, Ku, Kuv, Kv, d)[3]:
-                p[:] = trial
-            if not _small_step(dp, p, Tk, tol):
-                _polish(image, weight, jac, row0, col0, p, Ku, Kuv, Kv, sig_T, Tk, tol, d, mod)
-            flag = 0
-            break
+        if _solve(H, b, dp):
+            pred = 0.5 * np.dot(b, dp)
+            if _small_step(dp, p, Tk, tol):
+                trial[:] = p + dp
+                if _valid(trial, Ku, Kuv, Kv, d)[3]:
+                    p[:] = trial
+                flag = 0
+                break
+            # close to the optimum (pred in chi2 units): finish with Newton steps
+            resolved = pred <= CHI2_RESOLUTION * max(chi2, 1.0)
+            if pred <= polish_at or resolved:
+                trial[:] = p
+                if _polish(image, weight, jac, row0, col0, trial, Ku, Kuv, Kv, sig_T, Tk, tol,
+                           d, mod):
+                    p[:] = trial
+                    flag = 0
+                    break
+                if resolved:
+                    flag = 0  # polish failed but the GN point is statistically converged
+                    break
+                polish_at *= 1e-5  # retry only much closer
+                chi2 = const + _prior(p, sig_T) + _linearize(
+                    image, weight, jac, row0, col0, p, Ku, Kuv, Kv, sig_T, H, b, d, mod)
         accepted = False
         while lam < LAMBDA_MAX:
             A[:, :] = H
