@@ -125,11 +125,13 @@ def _row_model(jac, row0, col0, p, Ku, Kuv, Kv, d):
 
 
 @njit(cache=True, nogil=True)
-def _linearize(image, weight, jac, row0, col0, p, Ku, Kuv, Kv, sig_T, H, b, d, mod):
+def _linearize(image, weight, jac, row0, col0, p, Ku, Kuv, Kv, sig_T, H, b, d, mod,
+               want_H=True):
     """Data term ``S = sum w m (m - 2 I)`` at p (chi2 = sum w I^2 + S + prior).
 
     Also fills ``H = J^T J``, ``b = J^T r`` (prior included) and stores the model in
-    ``mod`` for the exact chi2 differences of :func:`_delta_chi2`.
+    ``mod`` for the exact chi2 differences of :func:`_delta_chi2`. ``want_H=False``
+    skips H (the finite-difference Hessian only needs b).
     """
     ok, Puu, Puv, Pvv, Q00, Q01, Q11, rc, cc, norm, _ = _row_model(
         jac, row0, col0, p, Ku, Kuv, Kv, d)
@@ -173,11 +175,16 @@ def _linearize(image, weight, jac, row0, col0, p, Ku, Kuv, Kv, sig_T, H, b, d, m
                 for k in range(3):
                     grad[2 + k] = m * (d[k, 0] * Lu + d[k, 1] * Luv + d[k, 2] * Lv)
                 grad[5] = m1
-                for i in range(NPAR):
-                    wg = w * grad[i]
-                    b[i] += wg * resid
-                    for j in range(i, NPAR):
-                        H[i, j] += wg * grad[j]
+                if want_H:
+                    for i in range(NPAR):
+                        wg = w * grad[i]
+                        b[i] += wg * resid
+                        for j in range(i, NPAR):
+                            H[i, j] += wg * grad[j]
+                else:
+                    wr = w * resid
+                    for i in range(NPAR):
+                        b[i] += wr * grad[i]
             f *= g
             g *= h
             du += j01
@@ -302,14 +309,15 @@ def _polish(image, weight, jac, row0, col0, p, Ku, Kuv, Kv, sig_T, Tk, tol, d, m
     scale = np.array([math.sqrt(0.5 * Ttot), math.sqrt(0.5 * Ttot), 1.0, 1.0, Ttot,
                       abs(p[5])])
     for _ in range(POLISH_ITER):
-        _linearize(image, weight, jac, row0, col0, q, Ku, Kuv, Kv, sig_T, H, b, d, mod)
+        _linearize(image, weight, jac, row0, col0, q, Ku, Kuv, Kv, sig_T, H, b, d, mod, False)
         for k in range(NPAR):
             eps = FD_STEP * scale[k]
             pk[:] = q
             pk[k] += eps
             if not _valid(pk, Ku, Kuv, Kv, d)[3]:
                 return False
-            _linearize(image, weight, jac, row0, col0, pk, Ku, Kuv, Kv, sig_T, H, bk, d, mod)
+            _linearize(image, weight, jac, row0, col0, pk, Ku, Kuv, Kv, sig_T, H, bk, d, mod,
+                       False)
             for i in range(NPAR):
                 Hn[i, k] = -(bk[i] - b[i]) / eps
         for i in range(NPAR):
