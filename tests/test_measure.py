@@ -385,3 +385,18 @@ def test_converged_results_do_not_depend_on_the_start():
     assert ok.mean() > 0.95
     for key in ("e1", "e2", "T", "row", "col", "flux"):
         np.testing.assert_allclose(g[key][ok], h[key][ok], rtol=1e-9, atol=1e-9)
+
+
+def test_gauss_fit_of_a_point_source():
+    # a star is the kernel itself: T scatters around 0 and T <= 0 is flagged, not raised
+    K = np.array([[0.2, 0.01], [0.01, 0.22]])  # [[Icc, Irc], [Irc, Irr]]
+    rng = np.random.default_rng(5)
+    sigma = 0.05
+    ims = draw((48, 48), J_PLAIN, 23.5, 23.5, K, 100.0)[None] + rng.normal(
+        scale=sigma, size=(30, 48, 48))
+    res = fit_gauss(ims, np.full_like(ims, sigma**-2), J_PLAIN, 23.5, 23.5, K[1, 1], K[0, 1],
+                    K[0, 0])
+    assert set(np.unique(res["flags"])) <= {0, F.NONPOS_SIZE}
+    ok = res["flags"] == 0
+    assert ok.any() and np.all(res["T"][ok] < 0.05 * (K[0, 0] + K[1, 1]))
+    np.testing.assert_allclose(res["flux"][ok], 100.0, rtol=0.02)

@@ -46,7 +46,8 @@ def fit_gauss(
         Kernel covariance in world arcsec^2 (``Irr = <v v>``, ``Icc = <u u>``); zeros
         fit an unconvolved Gaussian.
     guess : ndarray (N, 6), optional
-        ``(row, col, g1, g2, T, flux)`` to start from instead of adaptive moments.
+        ``(row, col, g1, g2, T, flux)`` to start from instead of adaptive moments; rows
+        with a NaN ``row`` start from adaptive moments, a flux <= 0 is re-estimated.
     maxiter : int
         Maximum Levenberg-Marquardt iterations (MAXIT beyond).
     tol : float
