@@ -185,19 +185,34 @@ class MemberArrays:
 
 
 def render_range(
-    cfg: SimConfig, start: int, stop: int
+    cfg: SimConfig,
+    start: int,
+    stop: int,
+    members: list[Member] | None = None,
+    keep: np.ndarray | None = None,
 ) -> tuple[list[dict], dict[str, MemberArrays]]:
     """Render objects ``start..stop`` for every member.
+
+    Parameters
+    ----------
+    cfg : SimConfig
+    start, stop : int
+        Object index range.
+    members : list of Member, optional
+        Members to render (default all of the design).
+    keep : ndarray of bool (stop - start,), optional
+        Render only these objects (the others still get their truth row).
 
     Returns
     -------
     truth : list of dict
         One per-object truth row (member-independent quantities and ``id``).
     members : dict of MemberArrays
-        Keyed by member name.
+        Keyed by member name; only the kept objects, in index order.
     """
-    members = cfg.members
-    n = stop - start
+    members = cfg.members if members is None else members
+    keep = np.ones(stop - start, dtype=bool) if keep is None else np.asarray(keep, dtype=bool)
+    n = int(keep.sum())
     shape = (n, cfg.box_size, cfg.box_size)
     out = {m.name: MemberArrays(
         image=np.empty(shape), noise=np.empty(shape), weight=np.empty(shape),
@@ -207,12 +222,15 @@ def render_range(
     centre = (cfg.box_size - 1) / 2.0
     ivar_ok = cfg.noise_sigma > 0
     ivar = 1.0 / cfg.noise_sigma**2 if ivar_ok else 1.0
-    for k, index in enumerate(range(start, stop)):
+    k = 0
+    for index, wanted in zip(range(start, stop), keep, strict=True):
         obj = draw_object(cfg, index)
+        truth.append({"id": index, "g1": obj.shear[0], "g2": obj.shear[1], **truth_row(obj)})
+        if not wanted:
+            continue
         psf_prof = _psf_profile(obj)
         psf_img = psf_image(cfg, obj)
         noise, fix = noise_fields(cfg, index)
-        truth.append({"id": index, "g1": obj.shear[0], "g2": obj.shear[1], **truth_row(obj)})
         for m in members:
             model = render_noiseless(cfg, obj, m, psf_prof)
             sgn = -1.0 if m.negate_noise else 1.0
@@ -223,4 +241,5 @@ def render_range(
             a.image[k], a.noise[k], a.weight[k], a.bmask[k] = image, sgn * fix, weight, bmask
             a.psf[k], a.row0[k], a.col0[k] = psf_img, centre + dy, centre + dx
             a.model_s2n[k] = np.sqrt((model**2).sum()) / cfg.noise_sigma if ivar_ok else np.inf
+        k += 1
     return truth, out

@@ -1,15 +1,19 @@
-"""Run an image simulation: a Dask bag over index chunks, then MEDS + truth output.
+"""Run an image simulation: Dask bags over index chunks, streamed into MEDS files.
 
-Each chunk renders every member of its objects and saves them to a temporary
-``.npz``; once all chunks are done (and the preselection has fixed how many objects
-each file holds) the members are streamed chunk by chunk into MEDS files, so memory
-stays bounded by one chunk whatever ``n``.
+Objects are deterministic functions of ``(seed, index)``, which the run exploits:
+with ``preselect`` a first, cheap pass renders only the reference member to measure
+S/N and fix which objects every file holds; the main pass then renders all members
+of the kept objects in waves of chunks and writes them straight into the MEDS
+writers. Memory is bounded by one wave and nothing is staged on disk, whatever ``n``.
 """
 
 from __future__ import annotations
 
-import secrets
-import shutil
+from collections.abc import Callable, Sequence
+from concurrent.futures import Executor, ProcessPoolExecutor
+from contextlib import ExitStack
+from functools import partial
+from multiprocessing import get_context
 from pathlib import Path
 
 import dask
@@ -18,98 +22,89 @@ import numpy as np
 import pandas as pd
 
 from mcalflow.sims.config import SimConfig
-from mcalflow.sims.design import SimDescription
+from mcalflow.sims.design import Member, SimDescription
 from mcalflow.sims.preselect import measured_s2n, preselect_mask
-from mcalflow.sims.render import render_range
+from mcalflow.sims.render import MemberArrays, render_range
 from mcalflow.stamps import StampBatch, pixel_jacobian
 
-ARRAYS = ("image", "noise", "weight", "bmask", "psf", "row0", "col0")
+#: object-member renderings per task (bounds the data a task sends back)
+TASK_RENDERINGS = 1600
 
 
 def jacobian(cfg: SimConfig) -> np.ndarray:
-    """The (constant) pixel Jacobian of every stamp."""
+    """The (constant) pixel Jacobian of every stamp (u along columns)."""
     return pixel_jacobian(cfg.scale)
 
 
-def render_chunk(cfg: SimConfig, start: int, stop: int, tmpdir: str) -> dict:
-    """Render, preselect and save objects ``start..stop``; returns the truth rows."""
-    truth, members = render_range(cfg, start, stop)
-    ref = next(m for m in cfg.members if m.is_reference)
-    a = members[ref.name]
-    n = stop - start
-    if cfg.preselect is not None:
-        jac = np.broadcast_to(jacobian(cfg), (n, 2, 2))
-        s2n, flags = measured_s2n(a.image, a.weight, jac, a.row0, a.col0)
-    else:
-        s2n, flags = np.full(n, np.nan), np.zeros(n, int)
-    keep = preselect_mask(s2n, flags, cfg.preselect)
-    arrays = {}
-    for name, m in members.items():
-        kept = m.subset(keep)
-        arrays.update({f"{name}.{k}": getattr(kept, k) for k in ARRAYS})
-        for row, val in zip(truth, m.model_s2n, strict=True):
-            row[f"model_s2n.{name}"] = float(val)
-    path = Path(tmpdir) / f"chunk_{start:010d}.npz"
-    np.savez(path, ids=np.arange(start, stop)[keep], **arrays)
-    for row, k, s in zip(truth, keep, s2n, strict=True):
-        row["preselected"] = bool(k)
-        row["s2n_presel"] = float(s)
-    return {"start": start, "path": str(path), "n_kept": int(keep.sum()), "truth": truth}
+def reference_member(cfg: SimConfig) -> Member:
+    """The member whose measurement decides the preselection."""
+    return next(m for m in cfg.members if m.is_reference)
 
 
-def _render_range_task(r: tuple[int, int], cfg: SimConfig, tmpdir: str) -> dict:
-    return render_chunk(cfg, r[0], r[1], tmpdir)
+# ------------------------------------------------------------------- tasks
+def preselect_task(r: tuple[int, int], cfg: SimConfig) -> dict:
+    """Measured S/N of the reference member of objects ``r[0]..r[1]``."""
+    ref = reference_member(cfg)
+    _, out = render_range(cfg, r[0], r[1], members=[ref])
+    a = out[ref.name]
+    jac = np.broadcast_to(jacobian(cfg), (len(a.row0), 2, 2))
+    s2n, flags = measured_s2n(a.image, a.weight, jac, a.row0, a.col0)
+    return {"start": r[0], "s2n": s2n, "flags": flags, "model_s2n": a.model_s2n}
+
+
+def render_task(r: tuple[int, int], cfg: SimConfig, keep: np.ndarray | None) -> dict:
+    """All members of the kept objects of ``r[0]..r[1]``, plus their truth rows."""
+    sub = None if keep is None else keep[r[0]:r[1]]
+    truth, members = render_range(cfg, r[0], r[1], keep=sub)
+    return {"start": r[0], "truth": truth, "members": members,
+            "ids": np.arange(r[0], r[1])[sub] if sub is not None else np.arange(r[0], r[1])}
+
+
+# --------------------------------------------------------------- execution
+def auto_chunk_size(n: int, workers: int, n_members: int = 1) -> int:
+    """About 8 tasks per worker, 10..500 objects and <= TASK_RENDERINGS renderings each."""
+    cap = max(10, TASK_RENDERINGS // max(n_members, 1))
+    return int(max(10, min(500, cap, -(-n // (8 * max(workers, 1))))))
 
 
 def _chunks(n: int, size: int) -> list[tuple[int, int]]:
     return [(s, min(s + size, n)) for s in range(0, n, size)]
 
 
-def auto_chunk_size(n: int, workers: int) -> int:
-    """About 8 tasks per worker (load balance), 10..500 objects each (overhead, memory)."""
-    return int(max(10, min(500, -(-n // (8 * max(workers, 1))))))
-
-
-def generate(cfg: SimConfig, tmpdir: str | Path, workers: int = 1,
-             chunk_size: int | None = None, progress: bool = True) -> list[dict]:
-    """Render every chunk in parallel; results sorted by start index."""
-    chunk_size = chunk_size or auto_chunk_size(cfg.n, workers)
-    ranges = _chunks(cfg.n, chunk_size)
-    bag = db.from_sequence(ranges, npartitions=max(len(ranges), 1))
-    bag = bag.map(_render_range_task, cfg, str(tmpdir))
-    # GalSim holds the GIL in much of its Python layer: processes, not threads
-    scheduler = "synchronous" if workers <= 1 else "processes"
-    kw = {} if workers <= 1 else {"num_workers": workers}
-    if progress:
-        from dask.diagnostics import ProgressBar
-
-        with ProgressBar():
-            results = dask.compute(bag, scheduler=scheduler, **kw)[0]
+def _compute(func: Callable, ranges: Sequence[tuple[int, int]], pool: Executor | None) -> list:
+    """Run ``func`` over index ranges as a Dask bag; results in range order."""
+    bag = db.from_sequence(list(ranges), npartitions=max(len(ranges), 1)).map(func)
+    if pool is None:
+        out = dask.compute(bag, scheduler="synchronous")[0]
     else:
-        results = dask.compute(bag, scheduler=scheduler, **kw)[0]
-    return sorted(results, key=lambda r: r["start"])
+        out = dask.compute(bag, scheduler="processes", pool=pool)[0]
+    return sorted(out, key=lambda r: r["start"])
 
 
-def member_batch(cfg: SimConfig, data, name: str) -> StampBatch:
-    """The StampBatch of one member from a saved chunk."""
-    ids = data["ids"]
+def _progress(total: int, desc: str, enabled: bool):
+    from tqdm import tqdm
+
+    return tqdm(total=total, desc=desc, unit="obj", disable=not enabled, smoothing=0.1)
+
+
+# ------------------------------------------------------------------ output
+def member_batch(cfg: SimConfig, a: MemberArrays, ids: np.ndarray) -> StampBatch:
+    """The StampBatch of one member's rendered objects."""
     return StampBatch.from_arrays(
-        data[f"{name}.image"], data[f"{name}.weight"], data[f"{name}.psf"],
-        jacobian=jacobian(cfg), row0=data[f"{name}.row0"], col0=data[f"{name}.col0"],
-        bmask=data[f"{name}.bmask"], ids=ids, noise=data[f"{name}.noise"],
-        patch=ids // cfg.patch_size,
+        a.image, a.weight, a.psf, jacobian=jacobian(cfg), row0=a.row0, col0=a.col0,
+        bmask=a.bmask, ids=ids, noise=a.noise, patch=ids // cfg.patch_size,
     )
 
 
-def truth_table(cfg: SimConfig, results: list[dict]) -> pd.DataFrame:
+def truth_table(cfg: SimConfig, base: pd.DataFrame, model_s2n: dict[str, np.ndarray]
+                ) -> pd.DataFrame:
     """One row per (object, member), with the member's shear and MEDS row."""
-    base = pd.DataFrame([row for r in results for row in r["truth"]])
-    # row in the MEDS files: kept objects in index order (same for every member)
     meds_row = np.full(len(base), -1, dtype=np.int64)
-    meds_row[base["preselected"].to_numpy()] = np.arange(int(base["preselected"].sum()))
+    kept = base["preselected"].to_numpy()
+    meds_row[kept] = np.arange(int(kept.sum()))
     frames = []
     for m in cfg.members:
-        df = base.drop(columns=[c for c in base.columns if c.startswith("model_s2n.")])
+        df = base.copy()
         df.insert(1, "group", df["id"].to_numpy())
         df.insert(2, "member", m.name)
         df["patch"] = df["id"] // cfg.patch_size
@@ -118,7 +113,7 @@ def truth_table(cfg: SimConfig, results: list[dict]) -> pd.DataFrame:
         df["rotate"] = m.rotate
         df["g1"] = m.sign * base["g1"]
         df["g2"] = m.sign * base["g2"]
-        df["model_s2n"] = base[f"model_s2n.{m.name}"]
+        df["model_s2n"] = model_s2n[m.name]
         df["meds_row"] = meds_row
         frames.append(df)
     return pd.concat(frames, ignore_index=True)
@@ -128,6 +123,24 @@ def run_sim(cfg: SimConfig, out: str | Path, workers: int = 1, chunk_size: int |
             zarr: bool = False, overwrite: bool = False, progress: bool = True,
             pixel_dtype: str = "f8") -> SimDescription:
     """Generate a simulation into ``out``: MEDS per member, truth.parquet, sim.json.
+
+    Parameters
+    ----------
+    cfg : SimConfig
+    out : path
+        Output directory (created).
+    workers : int
+        1: synchronous; more: a pool of that many processes.
+    chunk_size : int, optional
+        Objects per task (default :func:`auto_chunk_size`).
+    zarr : bool
+        Also write ``<member>.zarr`` stamp stores.
+    overwrite : bool
+        Replace existing outputs.
+    progress : bool
+        Show tqdm progress bars.
+    pixel_dtype : {"f8", "f4"}
+        MEDS pixel storage.
 
     Returns
     -------
@@ -140,47 +153,83 @@ def run_sim(cfg: SimConfig, out: str | Path, workers: int = 1, chunk_size: int |
     out.mkdir(parents=True, exist_ok=True)
     if (out / "sim.json").exists() and not overwrite:
         raise FileExistsError(f"{out / 'sim.json'} exists; pass overwrite=True to replace it")
-    tmp = out / f".chunks-{secrets.token_hex(4)}"
-    tmp.mkdir()
-    try:
-        results = generate(cfg, tmp, workers, chunk_size, progress)
-        total = sum(r["n_kept"] for r in results)
+    members = cfg.members
+    ref = reference_member(cfg)
+    ranges = _chunks(cfg.n, chunk_size or auto_chunk_size(cfg.n, workers, len(members)))
+    wave = max(1, 2 * workers)
+    with ExitStack() as stack:
+        pool = None
+        if workers > 1:  # GalSim holds the GIL in much of its Python layer: processes
+            ctx = get_context("spawn")
+            pool = stack.enter_context(ProcessPoolExecutor(workers, mp_context=ctx))
+
+        keep, s2n = None, np.full(cfg.n, np.nan)
+        ref_model_s2n = np.full(cfg.n, np.nan)
+        if cfg.preselect is not None:
+            bar = _progress(cfg.n, "preselect", progress)
+            for lo in range(0, len(ranges), wave):
+                for r in _compute(partial(preselect_task, cfg=cfg), ranges[lo:lo + wave], pool):
+                    sl = slice(r["start"], r["start"] + len(r["s2n"]))
+                    s2n[sl], ref_model_s2n[sl] = r["s2n"], r["model_s2n"]
+                    bar.update(len(r["s2n"]))
+                    keep_r = preselect_mask(r["s2n"], r["flags"], cfg.preselect)
+                    keep = keep_r if keep is None else np.concatenate([keep, keep_r])
+            bar.close()
+        total = cfg.n if keep is None else int(keep.sum())
         if total == 0:
             raise ValueError("no object passed the preselection; nothing to write")
-        files = {}
-        for m in cfg.members:
-            files[m.name] = f"{m.name}.fits"
+
+        files = {m.name: f"{m.name}.fits" for m in members}
+        writers = {}
+        for m in members:
             meta = {"sim_kind": cfg.kind, "sim_seed": cfg.seed, "sim_member": m.name,
                     "sim_sign": m.sign, "sim_negate_noise": m.negate_noise,
                     "sim_rotate": m.rotate, "sim_noise_sigma": cfg.noise_sigma}
-            with MEDSWriter(out / files[m.name], total, cfg.box_size,
-                            (cfg.psf_size, cfg.psf_size), has_noise=True, has_bmask=True,
-                            has_patch=True, pixel_dtype=pixel_dtype, metadata=meta,
-                            overwrite=overwrite) as writer:
-                offset = 0
-                for r in results:
-                    if r["n_kept"] == 0:
+            writers[m.name] = stack.enter_context(MEDSWriter(
+                out / files[m.name], total, cfg.box_size, (cfg.psf_size, cfg.psf_size),
+                has_noise=True, has_bmask=True, has_patch=True, pixel_dtype=pixel_dtype,
+                metadata=meta, overwrite=overwrite))
+
+        truth, offset = [], 0
+        model_s2n = {m.name: np.full(cfg.n, np.nan) for m in members}
+        model_s2n[ref.name][:] = ref_model_s2n  # preselected-out objects keep pass-1 values
+        bar = _progress(cfg.n, f"{cfg.kind} x{len(members)}", progress)
+        for lo in range(0, len(ranges), wave):
+            task = partial(render_task, cfg=cfg, keep=keep)
+            for r in _compute(task, ranges[lo:lo + wave], pool):
+                truth.extend(r["truth"])
+                ids = r["ids"]
+                for m in members:
+                    a = r["members"][m.name]
+                    model_s2n[m.name][ids] = a.model_s2n
+                    if len(ids) == 0:
                         continue
-                    with np.load(r["path"]) as data:
-                        batch = member_batch(cfg, data, m.name)
-                    writer.write(offset, batch)
+                    batch = member_batch(cfg, a, ids)
+                    writers[m.name].write(offset, batch)
                     if zarr:
                         _write_zarr(out / f"{m.name}.zarr", batch, append=offset > 0)
-                    offset += len(batch)
-        truth_table(cfg, results).to_parquet(out / "truth.parquet", index=False)
-        desc = SimDescription(
-            kind=cfg.kind, n=cfg.n, seed=cfg.seed,
-            shear=None if cfg.shear is None else list(cfg.shear),
-            noise_sigma=cfg.noise_sigma, members=cfg.members, options=cfg.to_dict(),
-            n_written=total, files=files,
-        )
-        desc.write(out / "sim.json")
-        return desc
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
+                offset += len(ids)
+                bar.update(len(r["truth"]))
+        bar.close()
+
+    base = pd.DataFrame(truth)
+    base["preselected"] = True if keep is None else keep
+    base["s2n_presel"] = s2n
+    truth_table(cfg, base, model_s2n).to_parquet(out / "truth.parquet", index=False)
+    desc = SimDescription(
+        kind=cfg.kind, n=cfg.n, seed=cfg.seed,
+        shear=None if cfg.shear is None else list(cfg.shear),
+        noise_sigma=cfg.noise_sigma, members=members, options=cfg.to_dict(),
+        n_written=total, files=files,
+    )
+    desc.write(out / "sim.json")
+    return desc
 
 
 def _write_zarr(path: Path, batch: StampBatch, append: bool) -> None:
     from mcalflow.io.zarr_store import write_zarr
 
     write_zarr(path, batch, append=append, overwrite=not append)
+
+
+__all__ = ["run_sim", "auto_chunk_size", "member_batch", "truth_table"]
