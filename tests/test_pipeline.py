@@ -1,0 +1,220 @@
+"""The Dask pipeline: rows in = rows out, determinism, resume, schedulers, bad input."""
+
+from __future__ import annotations
+
+import os
+import shutil
+import subprocess
+import sys
+import time
+
+import dask
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+
+from mcalflow.config import MetacalConfig
+from mcalflow.demo import simulate_exponentials
+from mcalflow.io import MEDSError, list_parts, read_catalog, write_meds
+from mcalflow.measure import flags as F
+from mcalflow.pipeline.cluster import dask_client
+from mcalflow.pipeline.graph import SumsSpec, plan_parts, run_part
+from mcalflow.pipeline.survey import RunSpec, run_survey, summarize_catalog
+from mcalflow.stamps import StampBatch
+from mcalflow.stats.cuts import CutError
+from mcalflow.stats.sums import ShearSums
+
+N = 48
+CUTS = ("flags == 0", "s2n > 10 & flags == 0")
+MEASURE_COLUMNS = [f"{q}_{t}" for q in ("flags", "e1", "e2", "T", "s2n", "flux")
+                   for t in ("noshear", "1p", "1m", "2p", "2m")] + ["id", "flags", "psf_T"]
+
+
+@pytest.fixture(scope="module")
+def meds_path(tmp_path_factory) -> str:
+    """A MEDS file of noisy exponentials with two bad objects (NaN stamp, zero weight)."""
+    good = simulate_exponentials(N, (0.02, 0.0), noise=5.0, seed=4, ring=False)
+    image, weight = good.image.copy(), good.weight.copy()
+    image[5] = np.nan
+    weight[9] = 0.0
+    batch = StampBatch.from_arrays(image, weight, good.psf, jacobian=good.jacobian,
+                                   row0=good.row0, col0=good.col0, ids=good.ids,
+                                   patch=np.arange(N) % 6)
+    path = str(tmp_path_factory.mktemp("meds") / "survey.fits")
+    write_meds(path, batch)
+    return path
+
+
+def _run(meds_path, out, batch_size=16, client=None, **kw) -> tuple[dict, ShearSums]:
+    spec = RunSpec(inputs=[meds_path], out=str(out), config=MetacalConfig(seed=3),
+                   cuts=CUTS, npatch=6, batch_size=batch_size, **kw)
+    if client is None:
+        with dask.config.set(scheduler="synchronous"):
+            summary = run_survey(spec, progress=False)
+    else:
+        summary = run_survey(spec, client=client, progress=False)
+    return summary, ShearSums.open(os.path.join(out, "sums.nc"))
+
+
+def _catalog(out):
+    return read_catalog(os.path.join(out, "catalog")).sort_by("id")
+
+
+def _assert_bitwise(a, b, columns=None, label=""):
+    """Column by column, bit for bit (NaN == NaN, unlike pyarrow's Table.equals)."""
+    columns = columns or a.column_names
+    assert a.num_rows == b.num_rows
+    for name in columns:
+        x, y = a.column(name).to_numpy(), b.column(name).to_numpy()
+        assert np.array_equal(x.view(np.int64), y.view(np.int64)), (label, name)
+
+
+def _assert_sums_equal(a: ShearSums, b: ShearSums, rtol=0.0):
+    for name, var in a.dataset.data_vars.items():
+        if rtol == 0.0 or name in ("nobj",):
+            np.testing.assert_array_equal(var.values, b.dataset[name].values, err_msg=name)
+        else:
+            np.testing.assert_allclose(var.values, b.dataset[name].values, rtol=rtol,
+                                       atol=1e-12, err_msg=name)
+
+
+def test_rows_in_equal_rows_out_with_bad_objects(meds_path, tmp_path):
+    summary, sums = _run(meds_path, tmp_path / "run")
+    cat = _catalog(tmp_path / "run")
+    assert cat.num_rows == N
+    ids = cat.column("id").to_numpy()
+    assert len(np.unique(ids)) == N
+    flags = cat.column("flags").to_numpy()
+    order = np.argsort(ids)
+    assert flags[order][5] & F.BAD_IMAGE
+    assert flags[order][9] & F.NO_GOOD_PIXELS
+    assert summary["flag_counts"]["total"] == N
+    assert summary["flag_counts"]["flagged"] >= 2
+    assert int(sums.dataset["nobj"].sel(type="noshear").sum(["patch"]).values[0]) <= N - 2
+
+
+def test_batch_size_and_workers_do_not_change_results(meds_path, tmp_path):
+    _, s16 = _run(meds_path, tmp_path / "b16", batch_size=16)
+    _, s48 = _run(meds_path, tmp_path / "b48", batch_size=48)
+    with dask_client(workers=1, quiet=True) as client:
+        _, s16_w1 = _run(meds_path, tmp_path / "w1", batch_size=16, client=client)
+    with dask_client(workers=2, quiet=True) as client:
+        _, s16_w2 = _run(meds_path, tmp_path / "w2", batch_size=16, client=client)
+    ref = _catalog(tmp_path / "b16")
+    for other in ("b48", "w1", "w2"):
+        _assert_bitwise(_catalog(tmp_path / other), ref, MEASURE_COLUMNS, other)
+    # the same partitioning reduces in the same order: sums bitwise identical
+    _assert_sums_equal(s16, s16_w1)
+    _assert_sums_equal(s16, s16_w2)
+    # another partitioning adds the same numbers in another order: equal to rounding
+    _assert_sums_equal(s16, s48, rtol=1e-12)
+
+
+def test_resume_equals_uninterrupted(meds_path, tmp_path):
+    _, full = _run(meds_path, tmp_path / "full")
+    out = tmp_path / "resumed"
+    catalog = str(out / "catalog")
+    parts = plan_parts([meds_path], catalog, 16)
+    spec = SumsSpec(cuts=CUTS, npatch=6, step=0.01)
+    run_part(parts[0], MetacalConfig(seed=3), spec)  # "stopped after 1 part"
+    open(os.path.join(catalog, ".survey-0000000016.parquet.x.tmp"), "w").close()  # debris
+    stamp = os.path.getmtime(parts[0].path)
+    time.sleep(0.01)
+    summary, resumed = _run(meds_path, out)
+    assert summary["resumed_parts"] == 1
+    assert os.path.getmtime(parts[0].path) == stamp  # skipped, not re-measured
+    _assert_sums_equal(full, resumed)
+    _assert_bitwise(_catalog(out), _catalog(tmp_path / "full"))
+
+
+def test_resume_refuses_a_different_configuration(meds_path, tmp_path):
+    _run(meds_path, tmp_path / "run")
+    spec = RunSpec(inputs=[meds_path], out=str(tmp_path / "run"), config=MetacalConfig(seed=4),
+                   cuts=CUTS, npatch=6, batch_size=16)
+    with pytest.raises(ValueError, match="different config"):
+        run_survey(spec, progress=False)
+
+
+def test_summarize_new_cut_without_remeasuring(meds_path, tmp_path):
+    _, sums = _run(meds_path, tmp_path / "run")
+    again, _ = summarize_catalog(str(tmp_path / "run"), CUTS)
+    _assert_sums_equal(sums, again, rtol=1e-12)
+    new, _ = summarize_catalog(str(tmp_path / "run"), ["s2n > 20 & flags == 0"])
+    n_new = new.dataset["nobj"].sel(type="noshear").sum().item()
+    n_old = sums.dataset["nobj"].sel(type="noshear", cut=CUTS[1]).sum().item()
+    assert 0 < n_new < n_old
+    os.remove(list_parts(tmp_path / "run" / "catalog")[0])
+    with pytest.raises(RuntimeError, match="parts are complete"):
+        summarize_catalog(str(tmp_path / "run"), CUTS)
+
+
+def test_bad_inputs_fail_before_work(meds_path, tmp_path):
+    out = tmp_path / "bad"
+    with pytest.raises(FileNotFoundError, match="missing.fits"):
+        _run(str(tmp_path / "missing.fits"), out)
+    truncated = tmp_path / "truncated.fits"
+    data = open(meds_path, "rb").read()
+    truncated.write_bytes(data[: len(data) // 2])
+    with pytest.raises(MEDSError, match="truncated"):
+        _run(str(truncated), out)
+    no_psf = tmp_path / "nopsf.fits"
+    _copy_without_psf(meds_path, no_psf)
+    with pytest.raises(MEDSError, match="psf"):
+        _run(str(no_psf), out)
+    with pytest.raises(CutError, match="import"):
+        RunSpec(inputs=[meds_path], out=str(out), cuts=("__import__('os')",))
+    assert not os.path.exists(out / "catalog") or not os.listdir(out / "catalog")
+
+
+def _copy_without_psf(src, dst):
+    import fitsio
+
+    with fitsio.FITS(src) as f, fitsio.FITS(str(dst), "rw", clobber=True) as g:
+        for hdu in f[1:]:
+            name = hdu.get_extname()
+            if name == "psf":
+                continue
+            g.write(hdu.read(), extname=name)
+
+
+def test_cli_against_a_real_scheduler_matches_local(meds_path, tmp_path):
+    """`dask scheduler` + two `dask worker` processes on 127.0.0.1, driven by --scheduler."""
+    dask_bin = shutil.which("dask", path=os.path.dirname(sys.executable))
+    if dask_bin is None:
+        pytest.skip("the dask command-line tool is not installed")
+    sched_file = tmp_path / "scheduler.json"
+    procs = [subprocess.Popen([dask_bin, "scheduler", "--host", "127.0.0.1", "--port", "0",
+                               "--no-dashboard", "--scheduler-file", str(sched_file)],
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)]
+    try:
+        for _ in range(300):
+            if sched_file.exists() and sched_file.stat().st_size > 0:
+                break
+            time.sleep(0.1)
+        import json
+
+        address = json.loads(sched_file.read_text())["address"]
+        for _ in range(2):
+            procs.append(subprocess.Popen(
+                [dask_bin, "worker", address, "--nthreads", "1", "--nworkers", "1",
+                 "--no-dashboard"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
+        from distributed import Client
+
+        with Client(address) as client:
+            client.wait_for_workers(2, timeout=60)
+        from mcalflow.cli import main
+
+        args = [meds_path, "--out", str(tmp_path / "remote"), "--scheduler", address,
+                "--batch-size", "16", "--npatch", "6", "--seed", "3", "--no-progress"]
+        for c in CUTS:
+            args += ["--cut", c]
+        assert main(["run", *args]) == 0
+    finally:
+        for p in procs[::-1]:
+            p.terminate()
+        for p in procs:
+            p.wait(timeout=30)
+    _, local = _run(meds_path, tmp_path / "local")
+    remote = ShearSums.open(tmp_path / "remote" / "sums.nc")
+    _assert_sums_equal(local, remote)
+    assert pq.read_metadata(list_parts(tmp_path / "remote" / "catalog")[0]).num_rows == 16
