@@ -1,0 +1,399 @@
+"""The batched Fourier engine: every metacal type from one transform per image.
+
+Same inputs, outputs and semantics as :func:`mcalflow.metacal.engine_galsim.metacal_galsim`
+(Lanczos-15 interpolated image and PSF, deconvolve, shear about the object centre in
+the sky frame, reconvolve, sample the pixel centres), computed for a whole batch with
+FFTs and a numba k-space gather instead of per-object GalSim profiles.
+
+Method (pixel frame x = column, y = row; ``J`` maps pixels to sky, ``k_pix = J^T k_sky``)
+------------------------------------------------------------------------------------------
+*The interpolant cancels.* A Lanczos-interpolated stamp ``a`` has the transform
+``U(k) A(k)``, with ``A(k) = sum_j a_j exp(-i k.x_j)`` the exact discrete-time Fourier
+transform (DTFT) of the pixel values and ``U`` the interpolant's transform. Image and PSF
+share ``U``, so deconvolution needs only ``A / B`` (B: DTFT of the PSF stamp): no
+interpolant, no approximation. A sky shear ``S`` is the pixel map ``M = J^-1 S J``
+(det 1) and the sheared, deconvolved image has the transform ``A(M^T k) / B(M^T k)``.
+Only the fixnoise path of a non-conformal WCS keeps a factor ``U(q) / U(Q^T q)`` (the
+PSF rotated by ``Q = J^-1 R J`` is off the pixel lattice), taken from a table.
+
+*DTFT at sheared points: a type-2 non-uniform FFT.* ``A`` is needed at ``q = M^T k``,
+off the FFT grid. Each stamp is divided by the transform of an "exponential of
+semicircle" kernel ``phi(z) = exp(beta (sqrt(1 - z^2) - 1))`` (deapodisation), zero-padded
+to ``Np = PAD_FACTOR * stamp`` and transformed once; then ``A(q) = sum_m phi(q/dk - m) A~_m``
+over the ``w x w`` nearest grid nodes. This is exact up to the aliases of the kernel's
+transform at ``x + Np``, which the padding places beyond the kernel's main lobe: with
+``PAD_FACTOR = 2`` and ``w = KERNEL_WIDTH`` the relative error is ~1e-(w-1) (Barnett et
+al. 2019, FINUFFT), 1e-7 for the PSF, whose stamp is half the size of the image's (so it
+is oversampled ~4x), and ~1e-6 for images: well below the noise and below GalSim's own
+Quintic k interpolation (~1e-4 of the noise). Weights are Horner polynomials fitted to
+``phi`` (no ``exp`` in the loop). One forward FFT per image, noise and PSF serves every
+type; the PSF rotated for fixnoise is a second gather of the same PSF grid.
+
+*Output.* The reconvolved spectrum is built directly on the output FFT grid (``nout``
+>= stamp + 8, the size GalSim picks for these stamps, so real-space folding is the same)
+with the kernel applied analytically (Gaussian) or as the exact DTFT of the kernel image
+times ``U`` (symmetrize). As in GalSim's ``drawImage``, the ky = +/-pi rows are summed
+into the Nyquist row and the deconvolution is cut at the PSF's maxk (a circle in the sky
+frame, see :func:`_psf_maxk`). Image and fixnoise paths are summed in k, so each type costs
+one inverse real FFT. Object centres enter as separable phases.
+
+Per-object failures (non-finite input, a PSF transform that vanishes) give ``ok=False``
+and zero images; nothing raises for one object.
+"""
+
+from __future__ import annotations
+
+from functools import lru_cache
+
+import numpy as np
+import scipy.fft as sfft
+
+from mcalflow.config import TYPE_SHEARS
+from mcalflow.metacal.engine_fourier_nb import metacal_spectra
+from mcalflow.metacal.fixnoise import NOISE_PSF_ROTATION_DEG
+from mcalflow.metacal.kernels import Kernels
+
+#: zero-padding factor of the forward transforms (NUFFT oversampling)
+PAD_FACTOR = 2.0
+#: width (grid nodes per axis) of the k-space interpolation kernel
+KERNEL_WIDTH = 6
+#: degree of the per-tap polynomial approximating the kernel
+POLY_DEGREE = 11
+#: objects per chunk (bounds the memory of the extended grids)
+CHUNK = 64
+#: minimum output FFT size beyond the stamp (real-space folding margin)
+OUT_MARGIN = 8
+#: alias the kx = -pi term into the Nyquist column (GalSim's Hermitian wrap)
+NYQUIST_SUM = False
+#: GalSim's InterpolatedImage padding and maxk threshold (for the PSF maxk emulation)
+GALSIM_PAD = 4
+MAXK_THRESHOLD = 1e-4
+LANCZOS_N = 15
+
+
+def metacal_fourier(
+    image: np.ndarray,
+    psf: np.ndarray,
+    jacobian: np.ndarray,
+    row0: np.ndarray,
+    col0: np.ndarray,
+    psf_row0: np.ndarray,
+    psf_col0: np.ndarray,
+    kernels: Kernels,
+    types: tuple[str, ...],
+    step: float,
+    noise: np.ndarray | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Metacal images of a batch with batched FFTs.
+
+    Parameters
+    ----------
+    image : ndarray (N, ny, nx)
+        Images with masked pixels already replaced.
+    psf : ndarray (N, py, px)
+        Unit-sum PSF images.
+    jacobian : ndarray (N, 2, 2)
+    row0, col0, psf_row0, psf_col0 : ndarray (N,)
+        Object and PSF centres; shears are applied about the object centre.
+    kernels : Kernels
+    types : tuple of str
+        Metacal types to make.
+    step : float
+        Shear step.
+    noise : ndarray (N, ny, nx), optional
+        fixnoise field; when given its (rotated) metacal image is added.
+
+    Returns
+    -------
+    images : ndarray (ntypes, N, ny, nx)
+    ok : ndarray (N,) bool
+        False where an object could not be processed (its images are zero).
+    """
+    image = np.asarray(image, dtype=np.float64)
+    n, ny, nx = image.shape
+    out = np.zeros((len(types), n, ny, nx))
+    ok = np.ones(n, dtype=bool)
+    if n == 0:
+        return out, ok
+    for start in range(0, n, CHUNK):
+        sl = slice(start, min(start + CHUNK, n))
+        sub = kernels.subset(np.arange(n)[sl])
+        o, k = _chunk(image[sl], np.asarray(psf, dtype=np.float64)[sl],
+                      np.asarray(jacobian, dtype=np.float64)[sl], np.asarray(row0)[sl],
+                      np.asarray(col0)[sl], np.asarray(psf_row0)[sl], np.asarray(psf_col0)[sl],
+                      sub, types, step, None if noise is None else np.asarray(noise)[sl])
+        out[:, sl] = o
+        ok[sl] = k
+    return out, ok
+
+
+# ----------------------------------------------------------------------------- geometry
+def _pixel_jacobian(jacobian: np.ndarray) -> np.ndarray:
+    """(u, v) = J (x, y) with x = column, y = row, from the MEDS-order Jacobian."""
+    return jacobian[:, :, ::-1].copy()
+
+
+def _shear_matrix(g1: float, g2: float) -> np.ndarray:
+    """GalSim's area-preserving shear matrix (reduced shear g)."""
+    return np.array([[1 + g1, g2], [g2, 1 - g1]]) / np.sqrt(1 - g1 * g1 - g2 * g2)
+
+
+def _rotation_matrix(deg: float) -> np.ndarray:
+    th = np.deg2rad(deg)
+    return np.array([[np.cos(th), -np.sin(th)], [np.sin(th), np.cos(th)]])
+
+
+def _point_sets(types, step, has_noise):
+    """Distinct shears to evaluate, with the type each one feeds in each path.
+
+    The image path of type t is evaluated at ``M(g_t)^T k`` and its noise path at
+    ``M(-g_t)^T k``; sets are shared (the noise path of 1p reuses the points of 1m).
+    """
+    shears, img_out, noise_out = [], [], []
+
+    def index(g):
+        for j, h in enumerate(shears):
+            if abs(h[0] - g[0]) < 1e-15 and abs(h[1] - g[1]) < 1e-15:
+                return j
+        shears.append(g)
+        img_out.append(-1)
+        noise_out.append(-1)
+        return len(shears) - 1
+
+    for t_index, t in enumerate(types):
+        s1, s2 = TYPE_SHEARS[t]
+        g = (s1 * step, s2 * step)
+        img_out[index(g)] = t_index
+        if has_noise:
+            noise_out[index((-g[0] + 0.0, -g[1] + 0.0))] = t_index
+    return shears, np.array(img_out, np.int64), np.array(noise_out, np.int64)
+
+
+def good_fft_size(n: int) -> int:
+    """Smallest 2^k or 3 * 2^k >= n."""
+    p = 1 << max(int(np.ceil(np.log2(max(n, 2)))), 1)
+    return min(p, 3 * p // 4) if 3 * p // 4 >= n else p
+
+
+# ------------------------------------------------------------------- interpolation kernel
+@lru_cache(maxsize=8)
+def _es_kernel(w: int, degree: int) -> tuple[float, np.ndarray]:
+    """beta and per-tap Horner coefficients of the ES kernel of width ``w``."""
+    beta = 2.30 * w
+    x = np.cos(np.pi * (np.arange(64) + 0.5) / 64) * 0.5  # Chebyshev nodes on [-1/2, 1/2]
+    coeffs = np.empty((w, degree + 1))
+    for tap in range(w):
+        z = (x + 0.5 * w - 0.5 - tap) / (0.5 * w)
+        phi = _es(z, beta)
+        coeffs[tap] = np.polynomial.polynomial.polyfit(x, phi, degree)[::-1]
+    return beta, coeffs
+
+
+def _es(z, beta):
+    z = np.asarray(z, dtype=float)
+    inside = np.abs(z) <= 1
+    return np.where(inside, np.exp(beta * (np.sqrt(np.clip(1 - z * z, 0, None)) - 1)), 0.0)
+
+
+def _es_hat(x: np.ndarray, w: int, beta: float, npad: int) -> np.ndarray:
+    """Transform of the kernel (width w grid nodes of 2 pi / npad) at positions x (pixels)."""
+    tau, wt = np.polynomial.legendre.leggauss(200)
+    tau = tau * 0.5 * w
+    phi = _es(tau / (0.5 * w), beta) * wt * 0.5 * w
+    return np.cos(2 * np.pi * np.outer(x, tau) / npad) @ phi
+
+
+@lru_cache(maxsize=4)
+def _uhat_table(dk: float = 1e-4) -> np.ndarray:
+    """1-d transform of GalSim's Lanczos-15 interpolant (conserve_dc), tabulated in |k|."""
+    import galsim
+
+    lz = galsim.Lanczos(LANCZOS_N)
+    k = np.arange(0.0, lz.krange + 2 * dk, dk)
+    return np.asarray(lz.kval(k), dtype=np.float64)
+
+
+# -------------------------------------------------------------------------------- grids
+def _forward(arr: np.ndarray, npad: int, w: int, beta: float) -> np.ndarray:
+    """Deapodised, zero-padded rfft2 of stamps, positions relative to pixel (ny//2, nx//2)."""
+    n, ay, ax = arr.shape
+    ry, rx = ay // 2, ax // 2
+    hy = _es_hat(np.arange(ay) - ry, w, beta, npad)
+    hx = _es_hat(np.arange(ax) - rx, w, beta, npad)
+    pad = np.zeros((n, npad, npad))
+    iy = (np.arange(ay) - ry) % npad
+    ix = (np.arange(ax) - rx) % npad
+    pad[:, iy[:, None], ix[None, :]] = arr / np.outer(hy, hx)
+    return sfft.rfft2(pad, workers=1)
+
+
+@lru_cache(maxsize=16)
+def _ext_index(npad: int, off: int):
+    """Map of the extended full k grid onto the rfft2 half plane (index, conjugate?)."""
+    m = np.arange(2 * off + 1) - off
+    my, mx = np.meshgrid(m % npad, m % npad, indexing="ij")
+    conj = mx > npad // 2
+    row = np.where(conj, (-my) % npad, my)
+    col = np.where(conj, npad - mx, mx)
+    return (row * (npad // 2 + 1) + col).ravel(), conj.ravel()
+
+
+def _extend(half: np.ndarray, npad: int, off: int) -> np.ndarray:
+    idx, conj = _ext_index(npad, off)
+    flat = half.reshape(half.shape[0], -1)[:, idx]
+    flat[:, conj] = np.conj(flat[:, conj])
+    return flat.reshape(half.shape[0], 2 * off + 1, 2 * off + 1)
+
+
+def _ring_maxk(arr: np.ndarray) -> np.ndarray:
+    """Pixel-frame maxk of stamps as GalSim's InterpolatedImage computes it.
+
+    The edge of the last square ring of the (``GALSIM_PAD`` x padded) DFT that still
+    exceeds ``MAXK_THRESHOLD`` of the flux, one grid step out. GalSim cuts the
+    deconvolution there and draws out to the smallest maxk of a convolution.
+    """
+    n, py, px = arr.shape
+    npad = good_fft_size(GALSIM_PAD * max(py, px))
+    amp = np.abs(sfft.rfft2(arr, s=(npad, npad), workers=1))
+    amp /= np.maximum(np.abs(arr.sum(axis=(1, 2))), 1e-300)[:, None, None]
+    fy = np.abs(np.fft.fftfreq(npad) * npad)
+    fx = np.arange(npad // 2 + 1)
+    ring = np.maximum(fy[:, None], fx[None, :]).astype(np.int64).ravel()
+    nring = npad // 2 + 1
+    peak = np.zeros((n, nring))
+    flat = amp.reshape(n, -1)
+    for i in range(n):
+        np.maximum.at(peak[i], ring, flat[i])
+    above = peak > MAXK_THRESHOLD
+    last = np.where(above.any(axis=1), nring - 1 - np.argmax(above[:, ::-1], axis=1), 0)
+    return (last + 1) * 2 * np.pi / npad
+
+
+def _singular_values(pjac: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    s = np.linalg.svd(pjac, compute_uv=False)
+    return s[:, -1], s[:, 0]
+
+
+def _kernel_maxk(kernels: Kernels, smax: np.ndarray) -> np.ndarray:
+    """Sky-frame maxk of the kernels (GalSim's: analytic Gaussian, or ring maxk)."""
+    if kernels.image is None:
+        sigma = np.where(np.isfinite(kernels.sigma) & (kernels.sigma > 0), kernels.sigma, 1.0)
+        return np.sqrt(-2 * np.log(MAXK_THRESHOLD)) / sigma
+    img = np.where(np.isfinite(kernels.image), kernels.image, 0.0)
+    return _ring_maxk(img) / smax
+
+
+# -------------------------------------------------------------------------------- chunk
+def _chunk(image, psf, jacobian, row0, col0, psf_row0, psf_col0, kernels, types, step, noise):
+    n, ny, nx = image.shape
+    _, py, px = psf.shape
+    w = KERNEL_WIDTH
+    beta, coeffs = _es_kernel(w, POLY_DEGREE)
+    npad = good_fft_size(int(np.ceil(PAD_FACTOR * max(ny, nx, py, px))))
+    nout = good_fft_size(max(ny, nx) + OUT_MARGIN)
+    dgrid = 2 * np.pi / npad
+
+    ok = np.isfinite(image).all(axis=(1, 2)) & np.isfinite(psf).all(axis=(1, 2))
+    ok &= np.isfinite(jacobian).all(axis=(1, 2)) & (np.abs(np.linalg.det(jacobian)) > 0)
+    if noise is not None:
+        ok &= np.isfinite(noise).all(axis=(1, 2))
+    if kernels.image is None:
+        ok &= np.isfinite(kernels.sigma) & (kernels.sigma > 0)
+    else:
+        ok &= np.isfinite(kernels.image).all(axis=(1, 2))
+    # run the failing objects on harmless placeholders, then zero them
+    safe = ~ok
+    pjac = _pixel_jacobian(np.where(safe[:, None, None], np.eye(2)[None], jacobian))
+    image = np.where(safe[:, None, None], 0.0, image)
+    psf = np.where(safe[:, None, None], 1.0 / (py * px), psf)
+    if noise is not None:
+        noise = np.where(safe[:, None, None], 0.0, noise)
+
+    jinv = np.linalg.inv(pjac)
+    jinv_t = np.transpose(jinv, (0, 2, 1)).copy()
+    rot = jinv @ _rotation_matrix(NOISE_PSF_ROTATION_DEG)[None] @ pjac
+    rot_t = np.transpose(rot, (0, 2, 1)).copy()
+    shears, img_out, noise_out = _point_sets(types, step, noise is not None)
+    mats = np.stack([jinv @ _shear_matrix(*g)[None] @ pjac for g in shears], axis=1)
+    set_mt = np.transpose(mats, (0, 1, 3, 2)).copy()
+
+    # reach of every gather (sets and rotated PSF) in grid nodes, for the extended grids
+    kreach = 1.1 * np.pi  # drawn k range (at most a few steps beyond Nyquist)
+    reach = np.abs(set_mt).sum(axis=3).max() * kreach
+    reach = max(reach, (np.abs(rot_t)[:, None] @ np.abs(set_mt)).sum(axis=3).max() * kreach)
+    off = int(np.ceil(reach / dgrid)) + w + 1
+
+    ext_img = _extend(_forward(image, npad, w, beta), npad, off)
+    ext_psf = _extend(_forward(psf, npad, w, beta), npad, off)
+    ext_noise = (np.zeros((0, 1, 1), complex) if noise is None
+                 else _extend(_forward(noise, npad, w, beta), npad, off))
+
+    # drawn k range: the output band, or up to the convolution's maxk when that exceeds
+    # Nyquist (GalSim then draws further out and wraps, i.e. aliases, the k image)
+    maxk_psf_pix = _ring_maxk(psf)
+    smin, smax = _singular_values(pjac)
+    maxk_psf = maxk_psf_pix / smax  # sky frame: GalSim's Deconvolve cut
+    maxk_img = np.pi * (1 + 2 / good_fft_size(GALSIM_PAD * max(ny, nx))) / smax
+    maxk_draw = np.minimum(np.minimum(maxk_img, maxk_psf), _kernel_maxk(kernels, smax)) * smax
+    dk_out = 2 * np.pi / nout
+    half = np.where(maxk_draw < np.pi, nout // 2,
+                    np.ceil(maxk_draw / dk_out - 1e-9)).astype(np.int64)
+    half = np.maximum(half, nout // 2)
+    hmax = int(half.max())
+
+    # separable phases: object centre, PSF centre (both relative to the grids' reference
+    # pixels) and the output sampling at the pixel centres
+    kx = np.arange(hmax + 1) * dk_out
+    ky = np.arange(-hmax, hmax + 1) * dk_out
+    xc = np.stack([col0, row0], axis=1)
+    d_img = xc - np.array([nx // 2, ny // 2])
+    d_psf = np.stack([psf_col0 - px // 2, psf_row0 - py // 2], axis=1)
+    u_img = np.einsum("nsij,nj->nsi", mats, d_img - d_psf) - xc[:, None]
+    d_rot = d_img - np.einsum("nij,nj->ni", rot, d_psf)
+    u_n = np.einsum("nsij,nj->nsi", mats, d_rot) - xc[:, None]
+    ph_img_x = np.exp(1j * u_img[..., 0:1] * kx)
+    ph_img_y = np.exp(1j * u_img[..., 1:2] * ky)
+    ph_n_x = np.exp(1j * u_n[..., 0:1] * kx)
+    ph_n_y = np.exp(1j * u_n[..., 1:2] * ky)
+
+    kern = _kernel_spectrum(kernels, pjac, jinv_t, kx, ky)
+    conformal = _is_conformal_rotation(rot)
+    table = _uhat_table()
+
+    spec = np.zeros((n, len(types), nout, nout // 2 + 1), dtype=np.complex128)
+    bad = np.zeros(n, dtype=bool)
+    metacal_spectra(ext_img, ext_psf, ext_noise, off, dgrid, coeffs, set_mt, img_out,
+                    noise_out, rot_t, ph_img_x, ph_img_y, ph_n_x, ph_n_y, kern, jinv_t,
+                    maxk_psf**2, table, 1e-4, not conformal, nout, half, NYQUIST_SUM,
+                    spec, bad)
+    real = sfft.irfft2(spec, s=(nout, nout), workers=1)[..., :ny, :nx]
+    ok &= ~bad & np.isfinite(real).all(axis=(1, 2, 3))
+    real[~ok] = 0.0
+    return np.transpose(real, (1, 0, 2, 3)), ok
+
+
+def _is_conformal_rotation(rot: np.ndarray) -> bool:
+    """True when every rotated PSF lies on the pixel lattice (so U cancels exactly)."""
+    r = np.round(rot)
+    return bool(np.allclose(rot, r, atol=1e-12))
+
+
+def _kernel_spectrum(kernels: Kernels, pjac, jinv_t, kx, ky) -> np.ndarray:
+    """Kernel transform on the output half plane (rows ky = -pi..pi), pixel frame."""
+    n = pjac.shape[0]
+    if kernels.image is None:
+        kxx, kyy = np.meshgrid(kx, ky)
+        ux = jinv_t[:, 0, 0, None, None] * kxx + jinv_t[:, 0, 1, None, None] * kyy
+        uy = jinv_t[:, 1, 0, None, None] * kxx + jinv_t[:, 1, 1, None, None] * kyy
+        s2 = np.where(np.isfinite(kernels.sigma), kernels.sigma, 1.0) ** 2
+        return np.exp(-0.5 * s2[:, None, None] * (ux**2 + uy**2)).astype(np.complex128)
+    img = np.where(np.isfinite(kernels.image), kernels.image, 0.0)
+    _, ky_n, kx_n = img.shape
+    # exact DTFT about the stamp's true centre, times the interpolant's transform
+    ex = np.exp(-1j * np.outer(kx, np.arange(kx_n) - (kx_n - 1) / 2))
+    ey = np.exp(-1j * np.outer(ky, np.arange(ky_n) - (ky_n - 1) / 2))
+    spec = ey[None] @ img @ ex.T[None]
+    table = _uhat_table()
+    ux = np.interp(np.abs(kx), np.arange(table.size) * 1e-4, table)
+    uy = np.interp(np.abs(ky), np.arange(table.size) * 1e-4, table)
+    return spec * np.outer(uy, ux)[None]
