@@ -139,7 +139,9 @@ def test_summarize_new_cut_without_remeasuring(meds_path, tmp_path):
     _, sums = _run(meds_path, tmp_path / "run")
     again, _ = summarize_catalog(str(tmp_path / "run"), CUTS)
     _assert_sums_equal(sums, again, rtol=1e-12)
-    new, _ = summarize_catalog(str(tmp_path / "run"), ["s2n > 20 & flags == 0"])
+    s2n = _catalog(tmp_path / "run").column("s2n_noshear").to_numpy()
+    median = float(np.nanmedian(s2n))
+    new, _ = summarize_catalog(str(tmp_path / "run"), [f"s2n > {median} & flags == 0"])
     n_new = new.dataset["nobj"].sel(type="noshear").sum().item()
     n_old = sums.dataset["nobj"].sel(type="noshear", cut=CUTS[1]).sum().item()
     assert 0 < n_new < n_old
@@ -218,3 +220,19 @@ def test_cli_against_a_real_scheduler_matches_local(meds_path, tmp_path):
     remote = ShearSums.open(tmp_path / "remote" / "sums.nc")
     _assert_sums_equal(local, remote)
     assert pq.read_metadata(list_parts(tmp_path / "remote" / "catalog")[0]).num_rows == 16
+
+
+def test_sky_patches_for_inputs_without_groups(tmp_path):
+    """No patch column: patches come from (ra, dec), the same for any partitioning."""
+    good = simulate_exponentials(24, (0.0, 0.0), noise=5.0, seed=8, ring=False)
+    rng = np.random.default_rng(0)
+    batch = StampBatch.from_arrays(good.image, good.weight, good.psf, jacobian=good.jacobian,
+                                   row0=good.row0, col0=good.col0, ids=good.ids,
+                                   ra=rng.uniform(10, 12, 24), dec=rng.uniform(-1, 1, 24))
+    path = str(tmp_path / "sky.fits")
+    write_meds(path, batch)
+    _run(path, tmp_path / "a", batch_size=8)
+    _run(path, tmp_path / "b", batch_size=24)
+    pa_, pb = (_catalog(tmp_path / d).column("patch").to_numpy() for d in ("a", "b"))
+    np.testing.assert_array_equal(pa_, pb)
+    assert pa_.min() >= 0 and pa_.max() < 6 and len(np.unique(pa_)) >= 4

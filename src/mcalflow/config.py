@@ -83,7 +83,9 @@ class MetacalConfig:
         names = {f.name for f in fields(cls)}
         unknown = set(d) - names
         if unknown:
-            raise ValueError(f"unknown metacal config keys {sorted(unknown)}; allowed {sorted(names)}")
+            raise ValueError(
+                f"unknown metacal config keys {sorted(unknown)}; allowed {sorted(names)}"
+            )
         return cls(**d)
 
 

@@ -48,5 +48,6 @@ def catalog_schema() -> pa.Schema:
     ]
     for t in TYPES:
         for q, (dtype, doc) in TYPE_QUANTITIES.items():
-            fields.append(pa.field(column_name(q, t), dtype, metadata={"description": f"{doc} ({t})"}))
+            meta = {"description": f"{doc} ({t})"}
+            fields.append(pa.field(column_name(q, t), dtype, metadata=meta))
     return pa.schema(fields)

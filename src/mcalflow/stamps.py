@@ -206,7 +206,8 @@ class StampBatch:
         psf_sum = np.where(psf_ok, np.nansum(np.where(np.isfinite(psf), psf, 0), axis=(1, 2)), 0)
         psf_ok &= psf_sum > 0
         flags[~psf_ok] |= F.BAD_PSF
-        psf = np.where(psf_ok[:, None, None], psf / np.where(psf_ok, psf_sum, 1.0)[:, None, None], 0)
+        norm = np.where(psf_ok, psf_sum, 1.0)[:, None, None]
+        psf = np.where(psf_ok[:, None, None], psf / norm, 0.0)
 
         outside = (row0 < -0.5) | (row0 > ny - 0.5) | (col0 < -0.5) | (col0 > nx - 0.5)
         outside |= ~np.isfinite(row0) | ~np.isfinite(col0)

@@ -41,6 +41,10 @@ class InMemoryStamps:
     def __repr__(self) -> str:
         return f"InMemoryStamps({self._name!r}, n={len(self)})"
 
+    def positions(self):
+        """``(ra, dec, has_patch)`` of every object (None where absent)."""
+        return self.batch.ra, self.batch.dec, self.batch.patch is not None
+
     def read_batch(self, start: int, stop: int) -> StampBatch:
         """Objects ``start <= i < stop`` (a copy; the stored batch is never shared)."""
         start, stop = check_range(start, stop, len(self), self._name)

@@ -79,6 +79,16 @@ class MEDSFile:
                         self._metadata[key] = value
         return dict(self._metadata)
 
+    def positions(self) -> tuple[np.ndarray | None, np.ndarray | None, bool]:
+        """``(ra, dec, has_patch)`` of every object (NaN/None where absent); cheap."""
+        cols = [c for c in ("ra", "dec") if c in self._columns]
+        ra = dec = None
+        if len(cols) == 2:
+            with fitsio.FITS(self.path) as f:
+                od = f[L.OBJECT_DATA].read(columns=cols)
+            ra, dec = od["ra"].astype(np.float64), od["dec"].astype(np.float64)
+        return ra, dec, "patch" in self._columns
+
     def read_batch(self, start: int, stop: int, cutout: int = 0) -> StampBatch:
         """Objects ``start <= i < stop``, cutout ``cutout`` of each, as a StampBatch.
 

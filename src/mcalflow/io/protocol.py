@@ -29,6 +29,10 @@ class StampSource(Protocol):
         """Objects ``start <= i < stop`` as one validated batch."""
         ...
 
+    def positions(self) -> tuple:
+        """``(ra, dec, has_patch)`` of all objects, without reading pixels."""
+        ...
+
 
 def check_range(start: int, stop: int, n: int, name: str) -> tuple[int, int]:
     """Validate a half-open object range against ``n`` objects.

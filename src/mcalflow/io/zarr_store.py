@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import os
 
+import numpy as np
 import xarray as xr
 
 from mcalflow.io.assemble import batch_from_stored
@@ -131,6 +132,13 @@ class ZarrStamps:
 
     def __repr__(self) -> str:
         return f"ZarrStamps({self.path!r}, n={self._n})"
+
+    def positions(self) -> tuple[np.ndarray | None, np.ndarray | None, bool]:
+        """``(ra, dec, has_patch)`` of every object (None where absent)."""
+        ds = self._open()
+        if "ra" not in ds.variables or "dec" not in ds.variables:
+            return None, None, "patch" in ds.variables
+        return ds["ra"].values, ds["dec"].values, "patch" in ds.variables
 
     def read_batch(self, start: int, stop: int) -> StampBatch:
         """Objects ``start <= i < stop`` as a validated StampBatch."""

@@ -13,11 +13,14 @@ import tempfile
 from dataclasses import dataclass
 
 import dask.bag as db
+import numpy as np
+import pyarrow as pa
 
 from mcalflow.batch import measure_batch
 from mcalflow.config import MetacalConfig
 from mcalflow.io.catalog import part_name, write_part
 from mcalflow.io.inputs import open_input
+from mcalflow.stats.patches import assign_patches, patches_from_groups
 from mcalflow.stats.sums import ShearSums
 
 SUMS_SUFFIX = ".sums.nc"
@@ -53,13 +56,42 @@ class Part:
         return os.path.exists(self.path) and os.path.exists(self.sums_path)
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class SumsSpec:
-    """How a part's catalog is turned into ShearSums."""
+    """How a part's catalog is turned into ShearSums.
+
+    Attributes
+    ----------
+    cuts : tuple of str
+    npatch : int
+        Jackknife patches: the catalog ``patch`` (a group id) modulo npatch.
+    step : float
+    centers : ndarray or None
+        Sky patch centres (:func:`mcalflow.stats.patches.fit_patch_centers`) for
+        objects without a patch of their own; without centres (or positions) such
+        objects are spread over patches by a hash of their id.
+    """
 
     cuts: tuple[str, ...]
     npatch: int
     step: float
+    centers: np.ndarray | None = None
+
+    def fill_patches(self, table: pa.Table) -> pa.Table:
+        """The table with ``patch`` set where the input had none (``patch < 0``)."""
+        patch = table.column("patch").to_numpy().copy()
+        need = patch < 0
+        if not need.any():
+            return table
+        ra = table.column("ra").to_numpy()[need]
+        dec = table.column("dec").to_numpy()[need]
+        ids = table.column("id").to_numpy()[need]
+        if self.centers is not None and np.all(np.isfinite(ra) & np.isfinite(dec)):
+            patch[need] = assign_patches(ra, dec, self.centers)
+        else:
+            patch[need] = patches_from_groups(ids, self.npatch)
+        index = table.column_names.index("patch")
+        return table.set_column(index, table.schema.field("patch"), pa.array(patch))
 
     def sums(self, table, half: str | None) -> ShearSums:
         """ShearSums of one measured table; patches are ``patch mod npatch``."""
@@ -113,7 +145,7 @@ def run_part(part: Part, config: MetacalConfig, spec: SumsSpec) -> ShearSums:
     if part.is_complete():
         return ShearSums.open(part.sums_path)
     batch = open_input(part.input).read_batch(part.start, part.stop)
-    table = measure_batch(batch, config)
+    table = spec.fill_patches(measure_batch(batch, config))
     sums = spec.sums(table, part.half)
     _write_sums_atomic(sums, part.sums_path)
     write_part(table, part.path)

@@ -23,6 +23,7 @@ from mcalflow.measure.flags import flag_counts
 from mcalflow.pipeline.graph import SumsSpec, build_graph, plan_parts
 from mcalflow.stats.bias import paired_mc
 from mcalflow.stats.cuts import parse_cuts
+from mcalflow.stats.patches import fit_patch_centers
 from mcalflow.stats.sums import DEFAULT_CUTS, ShearSums
 
 RUN_JSON = "run.json"
@@ -104,6 +105,27 @@ def resolve_inputs(spec: RunSpec) -> tuple[list[str], dict[str, str] | None, tup
     return inputs, halves, shear
 
 
+def sky_patch_centers(inputs: list[str], npatch: int) -> np.ndarray | None:
+    """Jackknife patch centres from the positions of inputs that carry no patch column.
+
+    Fitted once, before any work, on a deterministic subsample of all positions, so
+    the patch of an object never depends on how the survey is partitioned. None when
+    every input has its own patches, or positions are missing.
+    """
+    ra_all, dec_all = [], []
+    for path in inputs:
+        ra, dec, has_patch = open_input(path).positions()
+        if has_patch:
+            continue
+        if ra is None or not (np.all(np.isfinite(ra)) and np.all(np.isfinite(dec))):
+            return None
+        ra_all.append(ra)
+        dec_all.append(dec)
+    if not ra_all:
+        return None
+    return fit_patch_centers(np.concatenate(ra_all), np.concatenate(dec_all), npatch)
+
+
 def run_survey(spec: RunSpec, client=None, progress: bool = True) -> dict:
     """Measure a survey and write catalog, sums and summary.
 
@@ -127,7 +149,9 @@ def run_survey(spec: RunSpec, client=None, progress: bool = True) -> dict:
     _check_same_run(spec, inputs)
     parts = plan_parts(inputs, catalog_dir, spec.batch_size, halves)
     n_done = sum(p.is_complete() for p in parts)
-    sums_spec = SumsSpec(cuts=tuple(spec.cuts), npatch=spec.npatch, step=spec.config.step)
+    centers = sky_patch_centers(inputs, spec.npatch)
+    sums_spec = SumsSpec(cuts=tuple(spec.cuts), npatch=spec.npatch, step=spec.config.step,
+                         centers=centers)
     _write_run_json(spec, inputs, halves, shear)
     n_obj = sum(p.stop - p.start for p in parts)
     print(f"mcalflow run: {len(inputs)} inputs, {n_obj} objects, {len(parts)} parts "
