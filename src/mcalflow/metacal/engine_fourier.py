@@ -49,7 +49,7 @@ import numpy as np
 import scipy.fft as sfft
 
 from mcalflow.config import TYPE_SHEARS
-from mcalflow.metacal.engine_fourier_nb import metacal_spectra
+from mcalflow.metacal.engine_fourier_nb import extend_grids, metacal_spectra, rotate_grids
 from mcalflow.metacal.fixnoise import NOISE_PSF_ROTATION_DEG
 from mcalflow.metacal.kernels import Kernels
 
@@ -195,9 +195,14 @@ def _es(z, beta):
     return np.where(inside, np.exp(beta * (np.sqrt(np.clip(1 - z * z, 0, None)) - 1)), 0.0)
 
 
+@lru_cache(maxsize=2)
+def _legendre(n: int) -> tuple[np.ndarray, np.ndarray]:
+    return np.polynomial.legendre.leggauss(n)
+
+
 def _es_hat(x: np.ndarray, w: int, beta: float, npad: int) -> np.ndarray:
     """Transform of the kernel (width w grid nodes of 2 pi / npad) at positions x (pixels)."""
-    tau, wt = np.polynomial.legendre.leggauss(200)
+    tau, wt = _legendre(200)
     tau = tau * 0.5 * w
     phi = _es(tau / (0.5 * w), beta) * wt * 0.5 * w
     return np.cos(2 * np.pi * np.outer(x, tau) / npad) @ phi
@@ -227,22 +232,10 @@ def _forward(arr: np.ndarray, npad: int, w: int, beta: float) -> np.ndarray:
     return sfft.rfft2(pad, workers=1)
 
 
-@lru_cache(maxsize=16)
-def _ext_index(npad: int, off: int):
-    """Map of the extended full k grid onto the rfft2 half plane (index, conjugate?)."""
-    m = np.arange(2 * off + 1) - off
-    my, mx = np.meshgrid(m % npad, m % npad, indexing="ij")
-    conj = mx > npad // 2
-    row = np.where(conj, (-my) % npad, my)
-    col = np.where(conj, npad - mx, mx)
-    return (row * (npad // 2 + 1) + col).ravel(), conj.ravel()
-
-
 def _extend(half: np.ndarray, npad: int, off: int) -> np.ndarray:
-    idx, conj = _ext_index(npad, off)
-    flat = half.reshape(half.shape[0], -1)[:, idx]
-    flat[:, conj] = np.conj(flat[:, conj])
-    return flat.reshape(half.shape[0], 2 * off + 1, 2 * off + 1)
+    out = np.empty((half.shape[0], 2 * off + 1, 2 * off + 1), dtype=np.complex128)
+    extend_grids(half, npad, off, out)
+    return out
 
 
 def _ring_maxk(arr: np.ndarray) -> np.ndarray:
@@ -359,10 +352,14 @@ def _chunk(image, psf, jacobian, row0, col0, psf_row0, psf_col0, kernels, types,
     kern = _kernel_spectrum(kernels, pjac, jinv_t, kx, ky)
     conformal = _is_conformal_rotation(rot)
     table = _uhat_table()
+    ext_rot = np.zeros((0, 1, 1), complex)
+    if conformal and noise is not None:
+        ext_rot = np.empty_like(ext_psf)
+        rotate_grids(ext_psf, rot_t, off, ext_rot)
 
     spec = np.zeros((n, len(types), nout, nout // 2 + 1), dtype=np.complex128)
     bad = np.zeros(n, dtype=bool)
-    metacal_spectra(ext_img, ext_psf, ext_noise, off, dgrid, coeffs, set_mt, img_out,
+    metacal_spectra(ext_img, ext_psf, ext_noise, ext_rot, off, dgrid, coeffs, set_mt, img_out,
                     noise_out, rot_t, ph_img_x, ph_img_y, ph_n_x, ph_n_y, kern, jinv_t,
                     maxk_psf**2, table, 1e-4, not conformal, nout, half, NYQUIST_SUM,
                     spec, bad)
@@ -380,7 +377,6 @@ def _is_conformal_rotation(rot: np.ndarray) -> bool:
 
 def _kernel_spectrum(kernels: Kernels, pjac, jinv_t, kx, ky) -> np.ndarray:
     """Kernel transform on the output half plane (rows ky = -pi..pi), pixel frame."""
-    n = pjac.shape[0]
     if kernels.image is None:
         kxx, kyy = np.meshgrid(kx, ky)
         ux = jinv_t[:, 0, 0, None, None] * kxx + jinv_t[:, 0, 1, None, None] * kyy

@@ -59,7 +59,7 @@ def _put(out, i, t, row, mrow, ix, nout, nyq_sum, z):
 
 @nb.njit(cache=True)
 def metacal_spectra(
-    ext_img, ext_psf, ext_noise, off, dgrid, coeffs,
+    ext_img, ext_psf, ext_noise, ext_rot, off, dgrid, coeffs,
     set_mt, set_img_out, set_noise_out, rot_t, ph_img_x, ph_img_y, ph_n_x, ph_n_y,
     kern, jinv_t, maxk2, uhat_table, uhat_dk, use_uhat, nout, half, nyq_sum, out, bad,
 ):
@@ -69,6 +69,10 @@ def metacal_spectra(
     ----------
     ext_img, ext_psf, ext_noise : complex (N, E, E)
         Extended k grids (deapodised image, PSF, noise); ``ext_noise`` may have N = 0.
+    ext_rot : complex (N, E, E)
+        The PSF grid rotated onto itself (``E[Q^T m]``) when every ``Q`` is a lattice
+        rotation; then the rotated PSF shares the taps and weights of the other
+        grids (N = 0 otherwise, and ``B(Q^T q)`` is a second gather).
     off : int
         Extended index of k = 0.
     dgrid : float
@@ -111,6 +115,7 @@ def metacal_spectra(
     nsets = set_mt.shape[1]
     w = coeffs.shape[0]
     has_noise = ext_noise.shape[0] > 0
+    fused = ext_rot.shape[0] > 0
     hmax = kern.shape[2] - 1
     wx = np.empty(w)
     wy = np.empty(w)
@@ -156,6 +161,8 @@ def metacal_spectra(
                     b_im = 0.0
                     c_re = 0.0
                     c_im = 0.0
+                    e_re = 0.0
+                    e_im = 0.0
                     for r in range(w):
                         sa_re = 0.0
                         sa_im = 0.0
@@ -163,6 +170,8 @@ def metacal_spectra(
                         sb_im = 0.0
                         sc_re = 0.0
                         sc_im = 0.0
+                        se_re = 0.0
+                        se_im = 0.0
                         for c in range(w):
                             wc = wx[c]
                             va = gi[y0 + r, x0 + c]
@@ -175,7 +184,13 @@ def metacal_spectra(
                                 vc = ext_noise[i, y0 + r, x0 + c]
                                 sc_re += wc * vc.real
                                 sc_im += wc * vc.imag
+                                if fused:
+                                    ve = ext_rot[i, y0 + r, x0 + c]
+                                    se_re += wc * ve.real
+                                    se_im += wc * ve.imag
                         wr = wy[r]
+                        e_re += wr * se_re
+                        e_im += wr * se_im
                         a_re += wr * sa_re
                         a_im += wr * sa_im
                         b_re += wr * sb_re
@@ -191,13 +206,12 @@ def metacal_spectra(
                             _put(out, i, ti, row, mrow, ix, nout, nyq_sum,
                                  z * g * ph_img_x[i, s, ix] * ph_img_y[i, s, iy])
                     if tn >= 0:
-                        # rotated PSF: B(Q^T q), a second gather of the PSF grid
                         px = ra * qx + rb * qy
                         py = rc * qx + rd * qy
+                    if tn >= 0 and not fused:
+                        # rotated PSF off the lattice: B(Q^T q), a second gather
                         x1 = _weights(px * inv_d, coeffs, vx) + off
                         y1 = _weights(py * inv_d, coeffs, vy) + off
-                        e_re = 0.0
-                        e_im = 0.0
                         for r in range(w):
                             se_re = 0.0
                             se_im = 0.0
@@ -207,6 +221,7 @@ def metacal_spectra(
                                 se_im += vx[c] * ve.imag
                             e_re += vy[r] * se_re
                             e_im += vy[r] * se_im
+                    if tn >= 0:
                         den = e_re * e_re + e_im * e_im
                         if den == 0.0:
                             bad[i] = True
@@ -221,3 +236,42 @@ def metacal_spectra(
                             z *= num / dd
                         _put(out, i, tn, row, mrow, ix, nout, nyq_sum,
                              z * g * ph_n_x[i, s, ix] * ph_n_y[i, s, iy])
+
+
+@nb.njit(cache=True)
+def extend_grids(half, npad, off, out):
+    """Full, periodically extended k planes from rfft2 half planes.
+
+    ``out[i, e_y, e_x]`` is the transform at ``m = (e_x - off, e_y - off)``; the
+    negative-kx half comes from Hermitian symmetry.
+    """
+    n = half.shape[0]
+    size = 2 * off + 1
+    nh = npad // 2
+    for i in range(n):
+        for ey in range(size):
+            my = (ey - off) % npad
+            mmy = (-(ey - off)) % npad
+            for ex in range(size):
+                mx = (ex - off) % npad
+                if mx <= nh:
+                    out[i, ey, ex] = half[i, my, mx]
+                else:
+                    out[i, ey, ex] = half[i, mmy, npad - mx].conjugate()
+
+
+@nb.njit(cache=True)
+def rotate_grids(ext, rot_t, off, out):
+    """``out[i][m] = ext[i][Q^T m]`` for lattice rotations ``Q^T`` (integer matrices)."""
+    n = ext.shape[0]
+    size = ext.shape[1]
+    for i in range(n):
+        a = int(np.round(rot_t[i, 0, 0]))
+        b = int(np.round(rot_t[i, 0, 1]))
+        c = int(np.round(rot_t[i, 1, 0]))
+        d = int(np.round(rot_t[i, 1, 1]))
+        for ey in range(size):
+            my = ey - off
+            for ex in range(size):
+                mx = ex - off
+                out[i, c * mx + d * my + off, a * mx + b * my + off] = ext[i, ey, ex]

@@ -1,0 +1,168 @@
+"""The Fourier engine against the GalSim reference engine on the same noisy stamps.
+
+Noisy exponential galaxies (S/N ~ 20-50) behind a Moffat PSF (e2 = 0.025) on 0.263"
+pixels, fixnoise on; per kernel, for a diagonal and a rotated+sheared WCS and an odd
+stamp size. Tolerances (RMS image difference in units of the input noise sigma):
+
+- ``fitgauss``/``gauss``, diagonal WCS: 5e-4. Measured ~1e-4, which is GalSim's own
+  error: GalSim with ``pad_factor=8`` moves by the same 1e-4 and lands 2-10x closer to
+  this engine (its Quintic k interpolation of a 4x padded stamp is the limit).
+- rotated WCS: 3e-3. Measured ~1.8e-3; this engine matches a direct DTFT evaluation
+  of the same formula to 1e-5 there, and GalSim is stable to 1e-4 under padding, so
+  the remaining difference is in how GalSim draws non-diagonal WCS profiles.
+- ``symmetrize``: 5e-2. The kernel is a barely dilated PSF, so at Nyquist kernel/PSF
+  is ~0.5 and the metacal image is dominated by the band edge, where GalSim's result
+  depends on its own knobs: ``pad_factor=8`` alone moves it by 2e-2 (checked below).
+
+Responses agree far better than images: median |dR11| < 1e-3 per object (all kernels).
+"""
+
+from __future__ import annotations
+
+import galsim
+import numpy as np
+import pytest
+from simple_sims import DIAGONAL, PSF, rotated_jacobian
+
+from mcalflow.batch import measure_types
+from mcalflow.config import KERNELS, MetacalConfig
+from mcalflow.metacal import get_metacal
+from mcalflow.metacal.engine_fourier import metacal_fourier
+from mcalflow.metacal.wcs import galsim_wcs
+from mcalflow.stamps import StampBatch
+
+SIGMA = 0.1
+NOBJ = 8
+GEOMETRIES = {
+    "diagonal48": (DIAGONAL, 48),
+    "rotated-wcs48": (rotated_jacobian(), 48),
+    "diagonal51": (DIAGONAL, 51),
+}
+IMAGE_TOL = {"fitgauss": 5e-4, "gauss": 5e-4, "symmetrize": 5e-2}
+ROTATED_TOL = 3e-3
+_CACHE: dict = {}
+
+
+def noisy_batch(jacobian=DIAGONAL, stamp=48, n=NOBJ, seed=11) -> StampBatch:
+    """Noisy exponentials (S/N ~ 20-50) at random sub-pixel offsets, with a noise field."""
+    wcs = galsim_wcs(jacobian)
+    psf_img = PSF.drawImage(nx=25, ny=25, wcs=wcs).array
+    rng = np.random.default_rng(seed)
+    images, row0, col0 = [], [], []
+    for _ in range(n):
+        gal = galsim.Exponential(half_light_radius=rng.uniform(0.3, 0.7),
+                                 flux=rng.uniform(25, 60))
+        gal = gal.shear(g1=rng.uniform(-0.2, 0.2), g2=rng.uniform(-0.2, 0.2))
+        dx, dy = rng.uniform(-0.5, 0.5, size=2)
+        img = galsim.Convolve(gal, PSF).drawImage(nx=stamp, ny=stamp, wcs=wcs,
+                                                  offset=(dx, dy)).array
+        images.append(img + rng.normal(0, SIGMA, img.shape))
+        row0.append((stamp - 1) / 2 + dy)
+        col0.append((stamp - 1) / 2 + dx)
+    images = np.array(images)
+    noise = rng.normal(0, SIGMA, images.shape)
+    return StampBatch.from_arrays(images, np.full(images.shape, SIGMA**-2), psf_img,
+                                  jacobian=jacobian, row0=row0, col0=col0, noise=noise)
+
+
+def _pair(kernel, geometry):
+    key = (kernel, geometry)
+    if key not in _CACHE:
+        jac, stamp = GEOMETRIES[geometry]
+        batch = noisy_batch(jac, stamp)
+        out = {}
+        for engine in ("galsim", "fourier"):
+            cfg = MetacalConfig(kernel=kernel, engine=engine)
+            mcal = get_metacal(batch, cfg)
+            out[engine] = (mcal, measure_types(batch, mcal, cfg))
+        _CACHE[key] = (batch, out)
+    return _CACHE[key]
+
+
+@pytest.mark.parametrize("geometry", list(GEOMETRIES))
+@pytest.mark.parametrize("kernel", KERNELS)
+def test_images_match_galsim(kernel, geometry):
+    _, out = _pair(kernel, geometry)
+    g, f = out["galsim"][0], out["fourier"][0]
+    np.testing.assert_array_equal(g.flags, f.flags)
+    assert np.all(f.flags == 0)
+    rms = np.sqrt(np.mean((f.images - g.images) ** 2, axis=(2, 3))) / SIGMA
+    tol = IMAGE_TOL[kernel]
+    if geometry.startswith("rotated") and kernel != "symmetrize":
+        tol = ROTATED_TOL
+    assert rms.max() < tol, f"max RMS diff / sigma = {rms.max():.2e} (median {np.median(rms):.2e})"
+
+
+@pytest.mark.parametrize("geometry", list(GEOMETRIES))
+@pytest.mark.parametrize("kernel", KERNELS)
+def test_responses_match_galsim(kernel, geometry):
+    _, out = _pair(kernel, geometry)
+    r11 = {}
+    for engine, (_, res) in out.items():
+        assert np.all(res["1p"]["flags"] == 0) and np.all(res["1m"]["flags"] == 0)
+        r11[engine] = (res["1p"]["e1"] - res["1m"]["e1"]) / 0.02
+    d = np.abs(r11["fourier"] - r11["galsim"])
+    assert np.median(d) < 1e-3, f"median |dR11| = {np.median(d):.2e}"
+    for t in ("noshear", "2p"):
+        for q in ("e1", "e2"):
+            de = np.abs(out["fourier"][1][t][q] - out["galsim"][1][t][q])
+            assert np.median(de) < 2e-4 if kernel != "symmetrize" else np.median(de) < 2e-3
+
+
+def test_symmetrize_tolerance_is_galsims_own_sensitivity(monkeypatch):
+    """GalSim with pad_factor=8 moves symmetrize images as much as the engines differ."""
+    batch, out = _pair("symmetrize", "diagonal48")
+    base = out["galsim"][0].images
+    fourier = out["fourier"][0].images
+    original = galsim.InterpolatedImage
+
+    def padded(*args, **kwargs):
+        kwargs.setdefault("pad_factor", 8.0)
+        return original(*args, **kwargs)
+
+    monkeypatch.setattr(galsim, "InterpolatedImage", padded)
+    pad8 = get_metacal(batch.subset(slice(0, 3)), MetacalConfig(kernel="symmetrize")).images
+    own = np.median(np.sqrt(np.mean((pad8 - base[:, :3]) ** 2, axis=(2, 3)))) / SIGMA
+    ours = np.median(np.sqrt(np.mean((fourier[:, :3] - base[:, :3]) ** 2, axis=(2, 3)))) / SIGMA
+    assert own > 0.3 * ours, (own, ours)
+
+
+def test_flags_equal_on_bad_objects():
+    batch = noisy_batch(n=6)
+    image = batch.image.copy()
+    image[1, 3, 4] = np.nan  # BAD_IMAGE
+    psf = np.broadcast_to(batch.psf[0], batch.psf.shape).copy()
+    psf[3] = -psf[3]  # BAD_PSF (non-positive sum)
+    weight = batch.weight.copy()
+    weight[4] = 0.0  # NO_GOOD_PIXELS
+    bad = StampBatch.from_arrays(image, weight, psf, jacobian=batch.jacobian, row0=batch.row0,
+                                 col0=batch.col0, noise=batch.noise)
+    flags = {e: get_metacal(bad, MetacalConfig(engine=e)).flags for e in ("galsim", "fourier")}
+    np.testing.assert_array_equal(flags["galsim"], flags["fourier"])
+    assert np.count_nonzero(flags["fourier"]) == 3
+
+
+def test_per_object_failure_never_raises():
+    batch = noisy_batch(n=4)
+    mcal = get_metacal(batch, MetacalConfig(engine="fourier"))
+    image = batch.image.copy()
+    image[2, 5, 5] = np.inf
+    psf = batch.psf.copy()
+    psf[1] = 0.0  # a PSF with no transform to divide by
+    out, ok = metacal_fourier(image, psf, batch.jacobian, batch.row0, batch.col0,
+                              batch.psf_row0, batch.psf_col0, mcal.kernels,
+                              ("noshear", "1p"), 0.01, batch.noise)
+    np.testing.assert_array_equal(ok, [True, False, False, True])
+    assert np.all(out[:, ~ok] == 0)
+    np.testing.assert_allclose(out[:, ok], mcal.images[:2, ok], rtol=0, atol=1e-12)
+
+
+def test_deterministic_and_batch_independent():
+    batch = noisy_batch(jacobian=rotated_jacobian(), n=5)
+    for kernel in ("fitgauss", "symmetrize"):
+        cfg = MetacalConfig(kernel=kernel, engine="fourier")
+        a = get_metacal(batch, cfg).images
+        b = get_metacal(batch, cfg).images
+        assert np.array_equal(a, b)
+        part = get_metacal(batch.subset(slice(2, 5)), cfg).images
+        np.testing.assert_allclose(part, a[:, 2:5], rtol=0, atol=1e-12)
