@@ -69,7 +69,6 @@ def register(sub) -> None:
     s.add_argument("out", help="run directory")
     s.add_argument("--cut", action="append", dest="cuts", required=True)
     s.add_argument("--npatch", type=int)
-    s.add_argument("--no-selection", action="store_true", help="also show uncorrected")
     s.set_defaults(func=_summarize)
 
 
@@ -115,7 +114,4 @@ def _summarize(args: argparse.Namespace) -> int:
         print(f"mcalflow summarize: error: {err}", file=sys.stderr)
         return 2
     print(format_summary(sums, shear))
-    if args.no_selection and not sums.has_half:
-        print("-- without selection correction --")
-        print(sums.format_table(correct_selection=False))
     return 0

@@ -23,10 +23,13 @@ from mcalflow.measure.flags import flag_counts
 from mcalflow.pipeline.graph import SumsSpec, build_graph, plan_parts
 from mcalflow.stats.bias import paired_mc
 from mcalflow.stats.cuts import parse_cuts
+from mcalflow.stats.estimate import format_table
 from mcalflow.stats.patches import fit_patch_centers
 from mcalflow.stats.sums import DEFAULT_CUTS, ShearSums
 
 RUN_JSON = "run.json"
+#: columns of the per-cut table printed by `mcalflow run` / `summarize`
+SUMMARY_COLUMNS = ("N", "R11", "R22", "RS11", "RS22", "g1", "g1_err", "g2", "g2_err")
 
 
 @dataclass
@@ -209,14 +212,17 @@ def format_summary(sums: ShearSums, shear=None) -> str:
         for h in ("plus", "minus"):
             sub = ShearSums(sums.dataset.sel(half=h, drop=True))
             lines.append(f"-- {h} half --")
-            lines.append(sub.format_table())
+            lines.append(format_table(sub.estimate(), SUMMARY_COLUMNS))
         for corr in (True, False):
             mc = paired_mc(sums, shear, correct_selection=corr)
             label = "with" if corr else "WITHOUT"
             lines.append(f"-- m and c, {label} selection correction (g_true = {tuple(shear)}) --")
             lines.append(_format_mc(mc))
     else:
-        lines.append(sums.format_table())
+        lines.append(format_table(sums.estimate(), SUMMARY_COLUMNS))
+        lines.append("-- without selection correction --")
+        lines.append(format_table(sums.estimate(correct_selection=False),
+                                  [c for c in SUMMARY_COLUMNS if not c.startswith("RS")]))
     return "\n".join(lines)
 
 

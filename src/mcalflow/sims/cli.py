@@ -72,6 +72,7 @@ def _image_args(p: argparse.ArgumentParser, shear_default) -> None:
 
 def _run_image(args) -> int:
     from mcalflow.sims.config import SimConfig
+    from mcalflow.sims.paths import SharedDataMissing
     from mcalflow.sims.runner import run_sim
 
     kw = {}
@@ -89,6 +90,13 @@ def _run_image(args) -> int:
         mask_rotate=args.mask_rotate, preselect=args.preselect, paired=args.paired,
         negate_noise=args.negate_noise, rotate=args.rotate, patch_size=args.patch_size, **kw,
     )
+    try:  # inputs from ../shared/data: one clear error before any worker starts
+        from mcalflow.sims.cosmos import SizeFluxKDE
+
+        SizeFluxKDE.cosmos()
+    except SharedDataMissing as err:
+        print(f"mcalflow sim: error: {err}", file=sys.stderr)
+        return 2
     desc = run_sim(cfg, args.out, workers=args.workers, chunk_size=args.chunk_size,
                    zarr=args.zarr, overwrite=args.overwrite, progress=not args.quiet,
                    pixel_dtype="f4" if args.f4 else "f8")
