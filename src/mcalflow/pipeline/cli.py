@@ -99,9 +99,10 @@ def _run(args: argparse.Namespace) -> int:
     shear = tuple(summary["true_shear"]) if "true_shear" in summary else None
     print(format_summary(sums, shear))
     rate = summary.get("objects_per_second") or 0.0
-    flagged = summary["flag_counts"]["flagged"]
-    print(f"{summary['objects']} objects ({flagged} flagged) in {summary['seconds']:.1f} s "
-          f"({rate:.1f} objects/s); catalog and sums in {args.out}")
+    fc = summary["flag_counts"]
+    print(f"{summary['objects']} objects ({fc['flagged']} with object flags, "
+          f"{fc['flagged_any_type']} with a flag on some type) in {summary['seconds']:.1f} s "
+          f"({rate:.1f} objects/s); catalog, sums.nc, summary.json in {args.out}")
     return 0
 
 

@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from mcalflow.config import MetacalConfig
+from mcalflow.config import TYPES, MetacalConfig
 from mcalflow.io.catalog import read_catalog
 from mcalflow.io.inputs import expand_inputs, open_input
 from mcalflow.measure.flags import flag_counts
@@ -167,7 +167,7 @@ def run_survey(spec: RunSpec, client=None, progress: bool = True) -> dict:
         if progress:
             from distributed import progress as dask_progress
 
-            dask_progress(future)
+            dask_progress(future, interval="1s")
             print()
         sums = future.result()
     else:
@@ -316,9 +316,15 @@ def _check_same_run(spec: RunSpec, inputs) -> None:
 
 
 def _flag_counts(catalog_dir: str) -> dict:
-    flags = read_catalog(catalog_dir, columns=["flags"]).column("flags").to_numpy()
-    return {"total": int(len(flags)), "flagged": int(np.count_nonzero(flags)),
-            **flag_counts(flags)}
+    """Objects with object-level flags, with any per-type flag, and counts per bit."""
+    names = ["flags"] + [f"flags_{t}" for t in TYPES]
+    table = read_catalog(catalog_dir, columns=names)
+    obj = table.column("flags").to_numpy()
+    any_type = np.zeros(len(obj), dtype=np.int64)
+    for t in TYPES:
+        any_type |= table.column(f"flags_{t}").to_numpy()
+    return {"total": int(len(obj)), "flagged": int(np.count_nonzero(obj)),
+            "flagged_any_type": int(np.count_nonzero(any_type)), **flag_counts(any_type)}
 
 
 def _json_default(x):
