@@ -89,6 +89,7 @@ def test_rows_in_equal_rows_out_with_bad_objects(meds_path, tmp_path):
     assert flags[order][5] & F.BAD_IMAGE
     assert flags[order][9] & F.NO_GOOD_PIXELS
     assert summary["flag_counts"]["total"] == N
+    assert os.path.getsize(summary["figure"]) > 10_000  # summary.png written
     assert summary["flag_counts"]["flagged"] >= 2
     assert int(sums.dataset["nobj"].sel(type="noshear").sum(["patch"]).values[0]) <= N - 2
 

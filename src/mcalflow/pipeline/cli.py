@@ -102,7 +102,7 @@ def _run(args: argparse.Namespace) -> int:
     fc = summary["flag_counts"]
     print(f"{summary['objects']} objects ({fc['flagged']} with object flags, "
           f"{fc['flagged_any_type']} with a flag on some type) in {summary['seconds']:.1f} s "
-          f"({rate:.1f} objects/s); catalog, sums.nc, summary.json in {args.out}")
+          f"({rate:.1f} objects/s); catalog, sums.nc, summary.json, summary.png in {args.out}")
     return 0
 
 

@@ -186,6 +186,9 @@ def run_survey(spec: RunSpec, client=None, progress: bool = True) -> dict:
         objects_per_second=(n_obj / elapsed) if elapsed > 0 else None,
         flag_counts=_flag_counts(catalog_dir),
     )
+    from mcalflow.pipeline.plots import plot_run
+
+    summary["figure"] = plot_run(spec.out, sums, shear, step=spec.config.step)
     with open(os.path.join(spec.out, "summary.json"), "w") as fh:
         json.dump(summary, fh, indent=2, default=_json_default)
     return summary
