@@ -58,7 +58,7 @@ PAD_FACTOR = 2.0
 #: width (grid nodes per axis) of the k-space interpolation kernel
 KERNEL_WIDTH = 6
 #: degree of the per-tap polynomial approximating the kernel
-POLY_DEGREE = 11
+POLY_DEGREE = 8
 #: objects per chunk (bounds the memory of the extended grids)
 CHUNK = 64
 #: minimum output FFT size beyond the stamp (real-space folding margin)
@@ -310,16 +310,10 @@ def _chunk(image, psf, jacobian, row0, col0, psf_row0, psf_col0, kernels, types,
     mats = np.stack([jinv @ _shear_matrix(*g)[None] @ pjac for g in shears], axis=1)
     set_mt = np.transpose(mats, (0, 1, 3, 2)).copy()
 
-    # reach of every gather (sets and rotated PSF) in grid nodes, for the extended grids
-    kreach = 1.1 * np.pi  # drawn k range (at most a few steps beyond Nyquist)
-    reach = np.abs(set_mt).sum(axis=3).max() * kreach
-    reach = max(reach, (np.abs(rot_t)[:, None] @ np.abs(set_mt)).sum(axis=3).max() * kreach)
-    off = int(np.ceil(reach / dgrid)) + w + 1
 
-    ext_img = _extend(_forward(image, npad, w, beta), npad, off)
-    ext_psf = _extend(_forward(psf, npad, w, beta), npad, off)
-    ext_noise = (np.zeros((0, 1, 1), complex) if noise is None
-                 else _extend(_forward(noise, npad, w, beta), npad, off))
+    img_half = _forward(image, npad, w, beta)
+    psf_half = _forward(psf, npad, w, beta)
+    noise_half = None if noise is None else _forward(noise, npad, w, beta)
 
     # drawn k range: the output band, or up to the convolution's maxk when that exceeds
     # Nyquist (GalSim then draws further out and wraps, i.e. aliases, the k image)
@@ -333,6 +327,16 @@ def _chunk(image, psf, jacobian, row0, col0, psf_row0, psf_col0, kernels, types,
                     np.ceil(maxk_draw / dk_out - 1e-9)).astype(np.int64)
     half = np.maximum(half, nout // 2)
     hmax = int(half.max())
+
+    # reach of every gather (sets and rotated PSF) in grid nodes, for the extended grids
+    kreach = hmax * dk_out
+    reach = np.abs(set_mt).sum(axis=3).max() * kreach
+    reach = max(reach, (np.abs(rot_t)[:, None] @ np.abs(set_mt)).sum(axis=3).max() * kreach)
+    off = int(np.ceil(reach / dgrid)) + w // 2 + 2
+    ext_img = _extend(img_half, npad, off)
+    ext_psf = _extend(psf_half, npad, off)
+    ext_noise = (np.zeros((0, 1, 1), complex) if noise is None
+                 else _extend(noise_half, npad, off))
 
     # separable phases: object centre, PSF centre (both relative to the grids' reference
     # pixels) and the output sampling at the pixel centres

@@ -123,6 +123,12 @@ def metacal_spectra(
     vy = np.empty(w)
     dk_out = 2.0 * np.pi / nout
     inv_d = 1.0 / dgrid
+    # axis-aligned sets (q_x from kx only, q_y from ky only): weights tabulated per
+    # column and row instead of per point
+    tab_x = np.empty((hmax + 1, w))
+    tab_y = np.empty((2 * hmax + 1, w))
+    tab_x0 = np.empty(hmax + 1, np.int64)
+    tab_y0 = np.empty(2 * hmax + 1, np.int64)
     for i in range(n):
         gi = ext_img[i]
         gp = ext_psf[i]
@@ -136,6 +142,14 @@ def metacal_spectra(
                 continue
             ma, mb = set_mt[i, s, 0, 0], set_mt[i, s, 0, 1]
             mc, md = set_mt[i, s, 1, 0], set_mt[i, s, 1, 1]
+            separable = mb == 0.0 and mc == 0.0
+            if separable:
+                for ix in range(hmax + 1):
+                    tab_x0[ix] = _weights(ma * ix * dk_out * inv_d, coeffs, wx) + off
+                    tab_x[ix] = wx
+                for iy in range(2 * hmax + 1):
+                    tab_y0[iy] = _weights(md * (iy - hmax) * dk_out * inv_d, coeffs, wy) + off
+                    tab_y[iy] = wy
             h = half[i]
             for iy in range(hmax - h, hmax + h + 1):
                 jy = iy - hmax
@@ -153,8 +167,15 @@ def metacal_spectra(
                     if ux * ux + uy * uy > kmax2:
                         continue
                     g = kern[i, iy, ix]
-                    x0 = _weights(qx * inv_d, coeffs, wx) + off
-                    y0 = _weights(qy * inv_d, coeffs, wy) + off
+                    if separable:
+                        x0 = tab_x0[ix]
+                        y0 = tab_y0[iy]
+                        for c in range(w):
+                            wx[c] = tab_x[ix, c]
+                            wy[c] = tab_y[iy, c]
+                    else:
+                        x0 = _weights(qx * inv_d, coeffs, wx) + off
+                        y0 = _weights(qy * inv_d, coeffs, wy) + off
                     a_re = 0.0
                     a_im = 0.0
                     b_re = 0.0

@@ -1,0 +1,144 @@
+"""Metacal engine benchmark: GalSim reference vs the batched Fourier engine.
+
+Both engines run ``measure_batch`` (5 types, fixnoise, ``am``) on the same 48x48 noisy
+stamps; the floor is the time of the FFTs the Fourier engine cannot avoid (forward
+transforms of image, noise and PSF on its padded grid, one inverse per type). A second
+table splits the Fourier ``measure_batch`` into its steps, to show what dominates.
+
+    python benchmarks/bench_engine.py --n-galsim 200 --n 2000
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")  # one core: per-core numbers
+
+import galsim  # noqa: E402
+import numpy as np  # noqa: E402
+import scipy.fft as sfft  # noqa: E402
+
+from mcalflow.batch import build_table, measure_batch, measure_types  # noqa: E402
+from mcalflow.config import MetacalConfig  # noqa: E402
+from mcalflow.metacal import engine_fourier as ef  # noqa: E402
+from mcalflow.metacal import get_metacal, make_kernels, psf_moments  # noqa: E402
+from mcalflow.metacal.fixnoise import noise_fields  # noqa: E402
+from mcalflow.metacal.missing import replace_masked  # noqa: E402
+from mcalflow.metacal.wcs import galsim_wcs  # noqa: E402
+from mcalflow.stamps import StampBatch  # noqa: E402
+
+SCALE = 0.263
+PSF = galsim.Moffat(beta=3.5, fwhm=0.9).shear(g1=0.0, g2=0.025)
+
+
+def make_batch(n: int, stamp: int = 48, sigma: float = 0.1, seed: int = 1) -> StampBatch:
+    """Noisy exponential galaxies (S/N ~ 20-50), fixed Moffat PSF, diagonal WCS."""
+    jac = np.diag([SCALE, SCALE])
+    wcs = galsim_wcs(jac)
+    psf_img = PSF.drawImage(nx=25, ny=25, wcs=wcs).array
+    rng = np.random.default_rng(seed)
+    images, row0, col0 = [], [], []
+    for _ in range(n):
+        gal = galsim.Exponential(half_light_radius=rng.uniform(0.3, 0.7),
+                                 flux=rng.uniform(25, 60))
+        gal = gal.shear(g1=rng.uniform(-0.2, 0.2), g2=rng.uniform(-0.2, 0.2))
+        dx, dy = rng.uniform(-0.5, 0.5, size=2)
+        img = galsim.Convolve(gal, PSF).drawImage(nx=stamp, ny=stamp, wcs=wcs,
+                                                  offset=(dx, dy)).array
+        images.append(img + rng.normal(0, sigma, img.shape))
+        row0.append((stamp - 1) / 2 + dy)
+        col0.append((stamp - 1) / 2 + dx)
+    images = np.array(images)
+    return StampBatch.from_arrays(images, np.full(images.shape, sigma**-2), psf_img,
+                                  jacobian=jac, row0=row0, col0=col0, ids=np.arange(n))
+
+
+def timed(fn, *args, repeat: int = 1):
+    """Best CPU time of ``repeat`` calls (CPU, not wall: the box may be shared)."""
+    best = np.inf
+    out = None
+    for _ in range(repeat):
+        t0 = time.process_time()
+        out = fn(*args)
+        best = min(best, time.process_time() - t0)
+    return best, out
+
+
+def fft_floor(n: int, stamp: int, psf_size: int, ntypes: int) -> float:
+    """Seconds for the minimum FFTs of the Fourier engine on ``n`` objects."""
+    npad = ef.good_fft_size(int(np.ceil(ef.PAD_FACTOR * max(stamp, psf_size))))
+    nout = ef.good_fft_size(stamp + ef.OUT_MARGIN)
+    fwd = np.random.default_rng(0).normal(size=(n, npad, npad))
+    inv = sfft.rfft2(np.random.default_rng(1).normal(size=(n * ntypes, nout, nout)))
+    t_fwd, _ = timed(lambda: sfft.rfft2(fwd, workers=1), repeat=3)
+    t_inv, _ = timed(lambda: sfft.irfft2(inv, s=(nout, nout), workers=1), repeat=3)
+    return 3 * t_fwd + t_inv  # image, noise, PSF forward; one inverse per type
+
+
+def steps(batch: StampBatch, cfg: MetacalConfig) -> dict[str, float]:
+    """Seconds of each step of measure_batch (same calls as get_metacal/build_table)."""
+    out = {}
+    t, psf_mom = timed(psf_moments, batch.psf, batch.jacobian, batch.psf_row0, batch.psf_col0)
+    out["psf moments"] = t
+    t, kern = timed(lambda: make_kernels(cfg.kernel, batch.psf, batch.jacobian, batch.psf_row0,
+                                         batch.psf_col0, cfg.step, psf_mom=psf_mom))
+    out["kernels"] = t
+    t, (image, *_rest) = timed(lambda: replace_masked(
+        batch.image, batch.weight, batch.bmask, batch.jacobian, batch.row0, batch.col0))
+    out["mask fill"] = t
+    t, noise = timed(noise_fields, batch.weight, batch.ids, cfg.seed, batch.noise)
+    out["noise field"] = t
+    t, _ = timed(lambda: ef.metacal_fourier(image, batch.psf, batch.jacobian, batch.row0,
+                                            batch.col0, batch.psf_row0, batch.psf_col0, kern,
+                                            cfg.types, cfg.step, noise))
+    out["engine"] = t
+    mcal = get_metacal(batch, cfg)
+    t, _ = timed(measure_types, batch, mcal, cfg)
+    out["am (5 types)"] = t
+    t_all, _ = timed(build_table, batch, mcal, cfg)
+    out["table (+am)"] = t_all - out["am (5 types)"]
+    return out
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    ap.add_argument("--n", type=int, default=2000, help="objects for the Fourier engine")
+    ap.add_argument("--n-galsim", type=int, default=200, help="objects for the GalSim engine")
+    ap.add_argument("--kernel", default="fitgauss")
+    args = ap.parse_args(argv)
+
+    n = max(args.n, args.n_galsim)
+    batch = make_batch(n)
+    cfg_f = MetacalConfig(kernel=args.kernel, engine="fourier")
+    cfg_g = MetacalConfig(kernel=args.kernel, engine="galsim")
+    measure_batch(batch.subset(slice(0, 4)), cfg_f)  # numba compile / cache load
+    measure_batch(batch.subset(slice(0, 2)), cfg_g)
+
+    t_g, _ = timed(measure_batch, batch.subset(slice(0, args.n_galsim)), cfg_g)
+    t_f, _ = timed(measure_batch, batch.subset(slice(0, args.n)), cfg_f, repeat=2)
+    t_floor = fft_floor(args.n, 48, 25, len(cfg_f.types))
+    per = {"galsim measure_batch": t_g / args.n_galsim,
+           "fourier measure_batch": t_f / args.n,
+           "FFT floor": t_floor / args.n}
+    print(f"# kernel={args.kernel}, 48x48 stamps, 5 types + fixnoise + am, 1 core")
+    print(f"{'':24s} {'ms/object':>10s} {'objects/s':>10s} {'vs galsim':>10s}")
+    ref = per["galsim measure_batch"]
+    for name, sec in per.items():
+        print(f"{name:24s} {1e3 * sec:10.3f} {1 / sec:10.1f} {ref / sec:9.1f}x")
+    print(f"fourier / FFT floor: {per['fourier measure_batch'] / per['FFT floor']:.1f}x")
+
+    sub = batch.subset(slice(0, args.n))
+    parts = steps(sub, cfg_f)
+    total = sum(parts.values())
+    print(f"\n# fourier measure_batch by step ({args.n} objects)")
+    print(f"{'step':24s} {'ms/object':>10s} {'share':>7s}")
+    for name, sec in parts.items():
+        print(f"{name:24s} {1e3 * sec / args.n:10.3f} {100 * sec / total:6.1f}%")
+    sys.stdout.flush()
+
+
+if __name__ == "__main__":
+    main()
