@@ -20,6 +20,7 @@ from mcalflow.batch import measure_batch
 from mcalflow.config import MetacalConfig
 from mcalflow.io.catalog import part_name, write_part
 from mcalflow.io.inputs import open_input
+from mcalflow.stats.dask import aggregate
 from mcalflow.stats.patches import assign_patches, patches_from_groups
 from mcalflow.stats.sums import ShearSums
 
@@ -155,18 +156,11 @@ def run_part(part: Part, config: MetacalConfig, spec: SumsSpec) -> ShearSums:
 def build_graph(parts: list[Part], config: MetacalConfig, spec: SumsSpec, split_every: int = 8):
     """The lazy reduction of all parts to one ShearSums (a dask Item)."""
     bag = db.from_sequence(parts, npartitions=max(1, len(parts)))
+    # partitions hold ShearSums already, so both steps add them (in partition order,
+    # which keeps the reduction deterministic for a given partitioning)
     return bag.map(run_part, config=config, spec=spec).reduction(
-        _sum_partition, _sum_partition, split_every=split_every
+        aggregate, aggregate, split_every=split_every
     )
-
-
-def _sum_partition(items) -> ShearSums:
-    """Add ShearSums in their given order (partition order is deterministic)."""
-    items = list(items)
-    total = items[0]
-    for s in items[1:]:
-        total = total + s
-    return total
 
 
 def _write_sums_atomic(sums: ShearSums, path: str) -> None:
