@@ -237,3 +237,38 @@ def test_sky_patches_for_inputs_without_groups(tmp_path):
     pa_, pb = (_catalog(tmp_path / d).column("patch").to_numpy() for d in ("a", "b"))
     np.testing.assert_array_equal(pa_, pb)
     assert pa_.min() >= 0 and pa_.max() < 6 and len(np.unique(pa_)) >= 4
+
+
+def test_paired_simulation_through_the_cli(tmp_path, capsys):
+    """`mcalflow run SIMDIR --paired` pairs the sims' members by sim.json and prints m, c."""
+    from mcalflow.sims.paths import shared_data_dir
+
+    if not (shared_data_dir() / "cosmos_fits").exists():
+        pytest.skip(f"shared simulation data not found at {shared_data_dir()}")
+    from mcalflow.cli import main
+    from mcalflow.sims.config import SimConfig
+    from mcalflow.sims.runner import run_sim
+
+    cfg = SimConfig(kind="bdk", n=6, seed=2, shear=(0.02, 0.0), paired=True,
+                    negate_noise=True, rotate=True, bad_pixels=0.5)
+    desc = run_sim(cfg, tmp_path / "sim", progress=False)
+    (tmp_path / "run.yaml").write_text("npatch: 3\nbatch_size: 5\nseed: 7\n"
+                                      "cuts: ['flags == 0', 's2n > 5 & flags == 0']\n")
+    code = main(["run", str(tmp_path / "sim"), "--paired", "--out", str(tmp_path / "run"),
+                 "--workers", "1", "--config", str(tmp_path / "run.yaml"), "--no-progress"])
+    assert code == 0
+    out = capsys.readouterr().out
+    assert "m and c, with selection correction" in out and "WITHOUT" in out
+    import json
+
+    summary = json.loads((tmp_path / "run" / "summary.json").read_text())
+    assert summary["objects"] == 6 * len(desc.members) == 48
+    assert {r["cut"] for r in summary["mc_selection_corrected"]} == {"flags == 0",
+                                                                    "s2n > 5 & flags == 0"}
+    cat = read_catalog(tmp_path / "run" / "catalog")
+    assert cat.num_rows == 48
+    assert np.any(cat.column("mfrac").to_numpy() > 0)  # the bad pixels were replaced
+    run = json.loads((tmp_path / "run" / "run.json").read_text())
+    assert run["config"]["seed"] == 7 and run["npatch"] == 3
+    halves = set(run["halves"].values())
+    assert halves == {"plus", "minus"}
