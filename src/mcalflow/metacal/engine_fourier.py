@@ -49,7 +49,7 @@ import numpy as np
 import scipy.fft as sfft
 
 from mcalflow.config import TYPE_SHEARS
-from mcalflow.metacal.engine_fourier_nb import extend_grids, metacal_spectra, rotate_grids
+from mcalflow.metacal.engine_fourier_nb import extend_grids, metacal_spectra
 from mcalflow.metacal.fixnoise import NOISE_PSF_ROTATION_DEG
 from mcalflow.metacal.kernels import Kernels
 
@@ -225,17 +225,14 @@ def _forward(arr: np.ndarray, npad: int, w: int, beta: float) -> np.ndarray:
     ry, rx = ay // 2, ax // 2
     hy = _es_hat(np.arange(ay) - ry, w, beta, npad)
     hx = _es_hat(np.arange(ax) - rx, w, beta, npad)
+    src = arr * (1.0 / np.outer(hy, hx))
+    # pixel (ry, rx) at grid origin: the four quadrants of the stamp go to the corners
     pad = np.zeros((n, npad, npad))
-    iy = (np.arange(ay) - ry) % npad
-    ix = (np.arange(ax) - rx) % npad
-    pad[:, iy[:, None], ix[None, :]] = arr / np.outer(hy, hx)
+    pad[:, : ay - ry, : ax - rx] = src[:, ry:, rx:]
+    pad[:, : ay - ry, npad - rx:] = src[:, ry:, :rx]
+    pad[:, npad - ry:, : ax - rx] = src[:, :ry, rx:]
+    pad[:, npad - ry:, npad - rx:] = src[:, :ry, :rx]
     return sfft.rfft2(pad, workers=1)
-
-
-def _extend(half: np.ndarray, npad: int, off: int) -> np.ndarray:
-    out = np.empty((half.shape[0], 2 * off + 1, 2 * off + 1), dtype=np.complex128)
-    extend_grids(half, npad, off, out)
-    return out
 
 
 def _ring_maxk(arr: np.ndarray) -> np.ndarray:
@@ -247,6 +244,23 @@ def _ring_maxk(arr: np.ndarray) -> np.ndarray:
     """
     n, py, px = arr.shape
     npad = good_fft_size(GALSIM_PAD * max(py, px))
+    full = (npad // 2 + 1) * 2 * np.pi / npad
+    out = np.full(n, full)
+    # usual case first: the outermost ring (kx = pi or ky = pi) is above threshold
+    flux = np.maximum(np.abs(arr.sum(axis=(1, 2))), 1e-300)
+    sx = (-1.0) ** np.arange(px)
+    sy = (-1.0) ** np.arange(py)
+    col = np.abs(sfft.fft(arr @ sx, n=npad, axis=1, workers=1)).max(axis=1)
+    row = np.abs(sfft.fft(np.einsum("nyx,y->nx", arr, sy), n=npad, axis=1, workers=1)).max(axis=1)
+    rest = np.flatnonzero(np.maximum(col, row) / flux <= MAXK_THRESHOLD)
+    if len(rest) == 0:
+        return out
+    out[rest] = _ring_maxk_full(arr[rest], npad)
+    return out
+
+
+def _ring_maxk_full(arr: np.ndarray, npad: int) -> np.ndarray:
+    n = arr.shape[0]
     amp = np.abs(sfft.rfft2(arr, s=(npad, npad), workers=1))
     amp /= np.maximum(np.abs(arr.sum(axis=(1, 2))), 1e-300)[:, None, None]
     fy = np.abs(np.fft.fftfreq(npad) * npad)
@@ -328,15 +342,31 @@ def _chunk(image, psf, jacobian, row0, col0, psf_row0, psf_col0, kernels, types,
     half = np.maximum(half, nout // 2)
     hmax = int(half.max())
 
-    # reach of every gather (sets and rotated PSF) in grid nodes, for the extended grids
+    conformal = _is_conformal_rotation(rot)
+    fused = conformal and noise is not None
+    # reach of every gather (sets and rotated PSF) in grid nodes, for the extended grids;
+    # the drawn half plane has kx >= 0, so few negative-kx nodes are needed unless the
+    # rotated PSF is gathered separately
     kreach = hmax * dk_out
     reach = np.abs(set_mt).sum(axis=3).max() * kreach
     reach = max(reach, (np.abs(rot_t)[:, None] @ np.abs(set_mt)).sum(axis=3).max() * kreach)
-    off = int(np.ceil(reach / dgrid)) + w // 2 + 2
-    ext_img = _extend(img_half, npad, off)
-    ext_psf = _extend(psf_half, npad, off)
-    ext_noise = (np.zeros((0, 1, 1), complex) if noise is None
-                 else _extend(noise_half, npad, off))
+    oy = int(np.ceil(reach / dgrid)) + w // 2 + 2
+    ox = oy
+    if noise is None or fused:
+        neg = np.abs(set_mt[:, :, 0, 1]).max() * kreach
+        ox = int(np.ceil(neg / dgrid)) + w // 2 + 2
+    halves = [img_half, psf_half]
+    eye = np.broadcast_to(np.eye(2, dtype=np.int64), (n, 2, 2))
+    trans = [eye, eye]
+    if noise is not None:
+        halves.append(noise_half)
+        trans.append(eye)
+    if fused:
+        halves.append(psf_half)
+        trans.append(np.round(rot_t).astype(np.int64))
+    # 4 interleaved channels (unused ones zero) so every gather is one 8-double tap
+    ext = np.zeros((n, 2 * oy + 1, ox + oy + 1, 4), dtype=np.complex128)
+    extend_grids(np.stack(halves), np.ascontiguousarray(np.stack(trans)), npad, oy, ox, ext)
 
     # separable phases: object centre, PSF centre (both relative to the grids' reference
     # pixels) and the output sampling at the pixel centres
@@ -354,17 +384,13 @@ def _chunk(image, psf, jacobian, row0, col0, psf_row0, psf_col0, kernels, types,
     ph_n_y = np.exp(1j * u_n[..., 1:2] * ky)
 
     kern = _kernel_spectrum(kernels, pjac, jinv_t, kx, ky)
-    conformal = _is_conformal_rotation(rot)
     table = _uhat_table()
-    ext_rot = np.zeros((0, 1, 1), complex)
-    if conformal and noise is not None:
-        ext_rot = np.empty_like(ext_psf)
-        rotate_grids(ext_psf, rot_t, off, ext_rot)
 
     spec = np.zeros((n, len(types), nout, nout // 2 + 1), dtype=np.complex128)
     bad = np.zeros(n, dtype=bool)
-    metacal_spectra(ext_img, ext_psf, ext_noise, ext_rot, off, dgrid, coeffs, set_mt, img_out,
-                    noise_out, rot_t, ph_img_x, ph_img_y, ph_n_x, ph_n_y, kern, jinv_t,
+    metacal_spectra(ext.view(np.float64), noise is not None, fused, oy, ox, dgrid, coeffs,
+                    set_mt, img_out, noise_out, rot_t, ph_img_x, ph_img_y, ph_n_x, ph_n_y,
+                    kern, jinv_t,
                     maxk_psf**2, table, 1e-4, not conformal, nout, half, NYQUIST_SUM,
                     spec, bad)
     real = sfft.irfft2(spec, s=(nout, nout), workers=1)[..., :ny, :nx]

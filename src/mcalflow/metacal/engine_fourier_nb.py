@@ -57,9 +57,44 @@ def _put(out, i, t, row, mrow, ix, nout, nyq_sum, z):
         out[i, t, mrow, nout - ix] += z.conjugate()
 
 
+@nb.njit(cache=True, inline="always", fastmath=True)
+def _gather(g, y0, x0, wx, wy):
+    """``sum_{r,c} wy[r] wx[c] g[y0 + r, x0 + c]`` for the 4 interleaved complex channels.
+
+    ``g`` is the float view (re, im of each channel adjacent), so each tap is one
+    broadcast weight times 8 contiguous doubles: a short SIMD-friendly loop.
+    """
+    w = wx.shape[0]
+    a0 = a1 = a2 = a3 = a4 = a5 = a6 = a7 = 0.0
+    for r in range(w):
+        s0 = s1 = s2 = s3 = s4 = s5 = s6 = s7 = 0.0
+        yy = y0 + r
+        for c in range(w):
+            wc = wx[c]
+            xx = x0 + c
+            s0 += wc * g[yy, xx, 0]
+            s1 += wc * g[yy, xx, 1]
+            s2 += wc * g[yy, xx, 2]
+            s3 += wc * g[yy, xx, 3]
+            s4 += wc * g[yy, xx, 4]
+            s5 += wc * g[yy, xx, 5]
+            s6 += wc * g[yy, xx, 6]
+            s7 += wc * g[yy, xx, 7]
+        wr = wy[r]
+        a0 += wr * s0
+        a1 += wr * s1
+        a2 += wr * s2
+        a3 += wr * s3
+        a4 += wr * s4
+        a5 += wr * s5
+        a6 += wr * s6
+        a7 += wr * s7
+    return complex(a0, a1), complex(a2, a3), complex(a4, a5), complex(a6, a7)
+
+
 @nb.njit(cache=True)
 def metacal_spectra(
-    ext_img, ext_psf, ext_noise, ext_rot, off, dgrid, coeffs,
+    ext, has_noise, fused, oy, ox, dgrid, coeffs,
     set_mt, set_img_out, set_noise_out, rot_t, ph_img_x, ph_img_y, ph_n_x, ph_n_y,
     kern, jinv_t, maxk2, uhat_table, uhat_dk, use_uhat, nout, half, nyq_sum, out, bad,
 ):
@@ -67,14 +102,16 @@ def metacal_spectra(
 
     Parameters
     ----------
-    ext_img, ext_psf, ext_noise : complex (N, E, E)
-        Extended k grids (deapodised image, PSF, noise); ``ext_noise`` may have N = 0.
-    ext_rot : complex (N, E, E)
-        The PSF grid rotated onto itself (``E[Q^T m]``) when every ``Q`` is a lattice
-        rotation; then the rotated PSF shares the taps and weights of the other
-        grids (N = 0 otherwise, and ``B(Q^T q)`` is a second gather).
-    off : int
-        Extended index of k = 0.
+    ext : float (N, Ey, Ex, 8)
+        Float view of the extended k grids, 4 interleaved complex channels: deapodised
+        image, PSF, noise and, when every ``Q`` is a lattice rotation, the PSF rotated
+        onto itself (``B[Q^T m]``, sharing the taps and weights of the others;
+        otherwise ``B(Q^T q)`` is a second gather of the PSF channel). Channels
+        without data are zero.
+    has_noise, fused : bool
+        Whether channel 2 (noise) and channel 3 (rotated PSF) hold data.
+    oy, ox : int
+        Extended indices of k = 0.
     dgrid : float
         Grid spacing 2 pi / Np of the padded transforms (rad / pixel).
     coeffs : float (w, deg)
@@ -111,11 +148,9 @@ def metacal_spectra(
     bad : bool (N,)
         Set where a deconvolution hit a zero PSF transform.
     """
-    n = ext_img.shape[0]
+    n = ext.shape[0]
     nsets = set_mt.shape[1]
     w = coeffs.shape[0]
-    has_noise = ext_noise.shape[0] > 0
-    fused = ext_rot.shape[0] > 0
     hmax = kern.shape[2] - 1
     wx = np.empty(w)
     wy = np.empty(w)
@@ -130,8 +165,7 @@ def metacal_spectra(
     tab_x0 = np.empty(hmax + 1, np.int64)
     tab_y0 = np.empty(2 * hmax + 1, np.int64)
     for i in range(n):
-        gi = ext_img[i]
-        gp = ext_psf[i]
+        grid = ext[i]
         kmax2 = maxk2[i]
         ja, jb, jc, jd = jinv_t[i, 0, 0], jinv_t[i, 0, 1], jinv_t[i, 1, 0], jinv_t[i, 1, 1]
         ra, rb, rc, rd = rot_t[i, 0, 0], rot_t[i, 0, 1], rot_t[i, 1, 0], rot_t[i, 1, 1]
@@ -145,10 +179,10 @@ def metacal_spectra(
             separable = mb == 0.0 and mc == 0.0
             if separable:
                 for ix in range(hmax + 1):
-                    tab_x0[ix] = _weights(ma * ix * dk_out * inv_d, coeffs, wx) + off
+                    tab_x0[ix] = _weights(ma * ix * dk_out * inv_d, coeffs, wx) + ox
                     tab_x[ix] = wx
                 for iy in range(2 * hmax + 1):
-                    tab_y0[iy] = _weights(md * (iy - hmax) * dk_out * inv_d, coeffs, wy) + off
+                    tab_y0[iy] = _weights(md * (iy - hmax) * dk_out * inv_d, coeffs, wy) + oy
                     tab_y[iy] = wy
             h = half[i]
             for iy in range(hmax - h, hmax + h + 1):
@@ -174,125 +208,78 @@ def metacal_spectra(
                             wx[c] = tab_x[ix, c]
                             wy[c] = tab_y[iy, c]
                     else:
-                        x0 = _weights(qx * inv_d, coeffs, wx) + off
-                        y0 = _weights(qy * inv_d, coeffs, wy) + off
-                    a_re = 0.0
-                    a_im = 0.0
-                    b_re = 0.0
-                    b_im = 0.0
-                    c_re = 0.0
-                    c_im = 0.0
-                    e_re = 0.0
-                    e_im = 0.0
-                    for r in range(w):
-                        sa_re = 0.0
-                        sa_im = 0.0
-                        sb_re = 0.0
-                        sb_im = 0.0
-                        sc_re = 0.0
-                        sc_im = 0.0
-                        se_re = 0.0
-                        se_im = 0.0
-                        for c in range(w):
-                            wc = wx[c]
-                            va = gi[y0 + r, x0 + c]
-                            vb = gp[y0 + r, x0 + c]
-                            sa_re += wc * va.real
-                            sa_im += wc * va.imag
-                            sb_re += wc * vb.real
-                            sb_im += wc * vb.imag
-                            if tn >= 0:
-                                vc = ext_noise[i, y0 + r, x0 + c]
-                                sc_re += wc * vc.real
-                                sc_im += wc * vc.imag
-                                if fused:
-                                    ve = ext_rot[i, y0 + r, x0 + c]
-                                    se_re += wc * ve.real
-                                    se_im += wc * ve.imag
-                        wr = wy[r]
-                        e_re += wr * se_re
-                        e_im += wr * se_im
-                        a_re += wr * sa_re
-                        a_im += wr * sa_im
-                        b_re += wr * sb_re
-                        b_im += wr * sb_im
-                        c_re += wr * sc_re
-                        c_im += wr * sc_im
+                        x0 = _weights(qx * inv_d, coeffs, wx) + ox
+                        y0 = _weights(qy * inv_d, coeffs, wy) + oy
+                    va, vb, vc, ve = _gather(grid, y0, x0, wx, wy)
                     if ti >= 0:
-                        den = b_re * b_re + b_im * b_im
-                        if den == 0.0:
+                        if vb == 0:
                             bad[i] = True
                         else:
-                            z = complex(a_re * b_re + a_im * b_im, a_im * b_re - a_re * b_im) / den
+                            z = va / vb
                             _put(out, i, ti, row, mrow, ix, nout, nyq_sum,
                                  z * g * ph_img_x[i, s, ix] * ph_img_y[i, s, iy])
-                    if tn >= 0:
-                        px = ra * qx + rb * qy
-                        py = rc * qx + rd * qy
-                    if tn >= 0 and not fused:
+                    if tn < 0:
+                        continue
+                    px = ra * qx + rb * qy
+                    py = rc * qx + rd * qy
+                    if fused:
+                        e = ve
+                    else:
                         # rotated PSF off the lattice: B(Q^T q), a second gather
-                        x1 = _weights(px * inv_d, coeffs, vx) + off
-                        y1 = _weights(py * inv_d, coeffs, vy) + off
+                        x1 = _weights(px * inv_d, coeffs, vx) + ox
+                        y1 = _weights(py * inv_d, coeffs, vy) + oy
+                        e_re = 0.0
+                        e_im = 0.0
                         for r in range(w):
                             se_re = 0.0
                             se_im = 0.0
                             for c in range(w):
-                                ve = gp[y1 + r, x1 + c]
-                                se_re += vx[c] * ve.real
-                                se_im += vx[c] * ve.imag
+                                se_re += vx[c] * grid[y1 + r, x1 + c, 2]
+                                se_im += vx[c] * grid[y1 + r, x1 + c, 3]
                             e_re += vy[r] * se_re
                             e_im += vy[r] * se_im
-                    if tn >= 0:
-                        den = e_re * e_re + e_im * e_im
-                        if den == 0.0:
+                        e = complex(e_re, e_im)
+                    if e == 0:
+                        bad[i] = True
+                        continue
+                    z = vc / e
+                    if use_uhat:
+                        num = _uhat(qx, uhat_table, uhat_dk) * _uhat(qy, uhat_table, uhat_dk)
+                        dd = _uhat(px, uhat_table, uhat_dk) * _uhat(py, uhat_table, uhat_dk)
+                        if dd == 0.0:
                             bad[i] = True
                             continue
-                        z = complex(c_re * e_re + c_im * e_im, c_im * e_re - c_re * e_im) / den
-                        if use_uhat:
-                            num = _uhat(qx, uhat_table, uhat_dk) * _uhat(qy, uhat_table, uhat_dk)
-                            dd = _uhat(px, uhat_table, uhat_dk) * _uhat(py, uhat_table, uhat_dk)
-                            if dd == 0.0:
-                                bad[i] = True
-                                continue
-                            z *= num / dd
-                        _put(out, i, tn, row, mrow, ix, nout, nyq_sum,
-                             z * g * ph_n_x[i, s, ix] * ph_n_y[i, s, iy])
+                        z *= num / dd
+                    _put(out, i, tn, row, mrow, ix, nout, nyq_sum,
+                         z * g * ph_n_x[i, s, ix] * ph_n_y[i, s, iy])
 
 
 @nb.njit(cache=True)
-def extend_grids(half, npad, off, out):
-    """Full, periodically extended k planes from rfft2 half planes.
+def extend_grids(halves, trans, npad, oy, ox, out):
+    """Interleaved, periodically extended full k planes from rfft2 half planes.
 
-    ``out[i, e_y, e_x]`` is the transform at ``m = (e_x - off, e_y - off)``; the
-    negative-kx half comes from Hermitian symmetry.
+    ``out[i, e_y, e_x, ch]`` is channel ``ch``'s transform at ``T m`` with
+    ``m = (e_x - ox, e_y - oy)`` and ``T = trans[ch, i]`` (an integer matrix: the
+    identity, or a lattice rotation for the rotated PSF); the negative-kx half comes
+    from Hermitian symmetry.
     """
-    n = half.shape[0]
-    size = 2 * off + 1
+    nch = halves.shape[0]
+    n = halves.shape[1]
+    ey_n = out.shape[1]
+    ex_n = out.shape[2]
     nh = npad // 2
-    for i in range(n):
-        for ey in range(size):
-            my = (ey - off) % npad
-            mmy = (-(ey - off)) % npad
-            for ex in range(size):
-                mx = (ex - off) % npad
-                if mx <= nh:
-                    out[i, ey, ex] = half[i, my, mx]
-                else:
-                    out[i, ey, ex] = half[i, mmy, npad - mx].conjugate()
-
-
-@nb.njit(cache=True)
-def rotate_grids(ext, rot_t, off, out):
-    """``out[i][m] = ext[i][Q^T m]`` for lattice rotations ``Q^T`` (integer matrices)."""
-    n = ext.shape[0]
-    size = ext.shape[1]
-    for i in range(n):
-        a = int(np.round(rot_t[i, 0, 0]))
-        b = int(np.round(rot_t[i, 0, 1]))
-        c = int(np.round(rot_t[i, 1, 0]))
-        d = int(np.round(rot_t[i, 1, 1]))
-        for ey in range(size):
-            my = ey - off
-            for ex in range(size):
-                mx = ex - off
-                out[i, c * mx + d * my + off, a * mx + b * my + off] = ext[i, ey, ex]
+    for ch in range(nch):
+        for i in range(n):
+            a, b = trans[ch, i, 0, 0], trans[ch, i, 0, 1]
+            c, d = trans[ch, i, 1, 0], trans[ch, i, 1, 1]
+            src = halves[ch, i]
+            for ey in range(ey_n):
+                my = ey - oy
+                for ex in range(ex_n):
+                    mx = ex - ox
+                    tx = (a * mx + b * my) % npad
+                    ty = (c * mx + d * my) % npad
+                    if tx <= nh:
+                        out[i, ey, ex, ch] = src[ty, tx]
+                    else:
+                        out[i, ey, ex, ch] = src[(npad - ty) % npad, npad - tx].conjugate()
