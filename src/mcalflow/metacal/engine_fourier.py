@@ -19,15 +19,18 @@ PSF rotated by ``Q = J^-1 R J`` is off the pixel lattice), taken from a table.
 *DTFT at sheared points: a type-2 non-uniform FFT.* ``A`` is needed at ``q = M^T k``,
 off the FFT grid. Each stamp is divided by the transform of an "exponential of
 semicircle" kernel ``phi(z) = exp(beta (sqrt(1 - z^2) - 1))`` (deapodisation), zero-padded
-to ``Np = PAD_FACTOR * stamp`` and transformed once; then ``A(q) = sum_m phi(q/dk - m) A~_m``
-over the ``w x w`` nearest grid nodes. This is exact up to the aliases of the kernel's
-transform at ``x + Np``, which the padding places beyond the kernel's main lobe: with
-``PAD_FACTOR = 2`` and ``w = KERNEL_WIDTH`` the relative error is ~1e-(w-1) (Barnett et
-al. 2019, FINUFFT), 1e-7 for the PSF, whose stamp is half the size of the image's (so it
-is oversampled ~4x), and ~1e-6 for images: well below the noise and below GalSim's own
-Quintic k interpolation (~1e-4 of the noise). Weights are Horner polynomials fitted to
-``phi`` (no ``exp`` in the loop). One forward FFT per image, noise and PSF serves every
-type; the PSF rotated for fixnoise is a second gather of the same PSF grid.
+to ``Np = PAD_FACTOR * stamp`` (96 for 48x48) and transformed once; then
+``A(q) = sum_m phi(q/dk - m) A~_m`` over the ``w x w`` nearest grid nodes. This is exact
+up to the aliases of the kernel's transform at ``x + Np``, which the 2x padding pushes
+beyond the kernel's main lobe (Barnett et al. 2019, FINUFFT): measured against w = 8,
+``KERNEL_WIDTH = 5`` leaves 6e-5 of the noise sigma in the metacal images (w = 6: 6e-6),
+below GalSim's own Quintic k interpolation (~1e-4). The PSF stamp is half the image's
+size, so it is oversampled ~4x and more accurate still (its transform is ~1e-4 at
+Nyquist and is divided by). Weights are Horner polynomials fitted to ``phi`` (no
+``exp`` in the loop), tabulated per row/column when a set is axis-aligned. One forward
+FFT per image, noise and PSF serves every type; the PSF rotated for fixnoise is, for a
+lattice rotation (square pixels), the same grid re-indexed, else a second gather. The
+four grids are interleaved so that each tap reads 8 contiguous doubles.
 
 *Output.* The reconvolved spectrum is built directly on the output FFT grid (``nout``
 >= stamp + 8, the size GalSim picks for these stamps, so real-space folding is the same)
@@ -55,8 +58,9 @@ from mcalflow.metacal.kernels import Kernels
 
 #: zero-padding factor of the forward transforms (NUFFT oversampling)
 PAD_FACTOR = 2.0
-#: width (grid nodes per axis) of the k-space interpolation kernel
-KERNEL_WIDTH = 6
+#: width (grid nodes per axis) of the k-space interpolation kernel: 5 gives images
+#: within 6e-5 of the noise sigma of the exact transform (6: 6e-6 for 15% more time)
+KERNEL_WIDTH = 5
 #: degree of the per-tap polynomial approximating the kernel
 POLY_DEGREE = 8
 #: objects per chunk (bounds the memory of the extended grids)
@@ -175,10 +179,18 @@ def good_fft_size(n: int) -> int:
     return min(p, 3 * p // 4) if 3 * p // 4 >= n else p
 
 
+def _even_fast_len(n: int) -> int:
+    """Smallest even FFT-friendly size >= n."""
+    m = sfft.next_fast_len(n, real=True)
+    while m % 2:
+        m = sfft.next_fast_len(m + 1, real=True)
+    return m
+
+
 # ------------------------------------------------------------------- interpolation kernel
 @lru_cache(maxsize=8)
 def _es_kernel(w: int, degree: int) -> tuple[float, np.ndarray]:
-    """beta and per-tap Horner coefficients of the ES kernel of width ``w``."""
+    """beta and Horner coefficients ``(degree + 1, w)`` of the ES kernel of width ``w``."""
     beta = 2.30 * w
     x = np.cos(np.pi * (np.arange(64) + 0.5) / 64) * 0.5  # Chebyshev nodes on [-1/2, 1/2]
     coeffs = np.empty((w, degree + 1))
@@ -186,7 +198,7 @@ def _es_kernel(w: int, degree: int) -> tuple[float, np.ndarray]:
         z = (x + 0.5 * w - 0.5 - tap) / (0.5 * w)
         phi = _es(z, beta)
         coeffs[tap] = np.polynomial.polynomial.polyfit(x, phi, degree)[::-1]
-    return beta, coeffs
+    return beta, np.ascontiguousarray(coeffs.T)
 
 
 def _es(z, beta):
@@ -296,7 +308,7 @@ def _chunk(image, psf, jacobian, row0, col0, psf_row0, psf_col0, kernels, types,
     _, py, px = psf.shape
     w = KERNEL_WIDTH
     beta, coeffs = _es_kernel(w, POLY_DEGREE)
-    npad = good_fft_size(int(np.ceil(PAD_FACTOR * max(ny, nx, py, px))))
+    npad = _even_fast_len(int(np.ceil(PAD_FACTOR * max(ny, nx, py, px))))
     nout = good_fft_size(max(ny, nx) + OUT_MARGIN)
     dgrid = 2 * np.pi / npad
 
@@ -393,7 +405,9 @@ def _chunk(image, psf, jacobian, row0, col0, psf_row0, psf_col0, kernels, types,
                     kern, jinv_t,
                     maxk_psf**2, table, 1e-4, not conformal, nout, half, NYQUIST_SUM,
                     spec, bad)
-    real = sfft.irfft2(spec, s=(nout, nout), workers=1)[..., :ny, :nx]
+    # inverse: ky pass on the half plane, keep the stamp's rows, then the real kx pass
+    cols = sfft.ifft(spec, axis=2, workers=1)[:, :, :ny]
+    real = sfft.irfft(cols, n=nout, axis=3, workers=1)[..., :nx]
     ok &= ~bad & np.isfinite(real).all(axis=(1, 2, 3))
     real[~ok] = 0.0
     return np.transpose(real, (1, 0, 2, 3)), ok

@@ -12,23 +12,24 @@ import numba as nb
 import numpy as np
 
 
-@nb.njit(cache=True, inline="always")
+@nb.njit(cache=True, inline="always", fastmath=True)
 def _weights(t, coeffs, out):
     """Kernel weights of the ``w`` grid nodes around grid coordinate ``t``.
 
     Returns the index of the first node; ``out[l]`` is the weight of node ``i0 + l``.
-    Each tap's weight is a polynomial (Horner, ``coeffs[l]`` highest power first) in
-    the centred fractional offset, which is much cheaper than ``exp(sqrt(.))``.
+    Each tap's weight is a polynomial in the centred fractional offset,
+    ``coeffs[d, l]`` (highest power first), evaluated by Horner for all taps at
+    once: much cheaper than ``exp(sqrt(.))`` and vectorisable over taps.
     """
-    w = coeffs.shape[0]
-    deg = coeffs.shape[1]
+    deg = coeffs.shape[0]
+    w = coeffs.shape[1]
     i0 = int(np.ceil(t - 0.5 * w))
     x = t - i0 - 0.5 * w + 0.5  # in (-1/2, 1/2]
     for tap in range(w):
-        v = coeffs[tap, 0]
-        for d in range(1, deg):
-            v = v * x + coeffs[tap, d]
-        out[tap] = v
+        out[tap] = coeffs[0, tap]
+    for d in range(1, deg):
+        for tap in range(w):
+            out[tap] = out[tap] * x + coeffs[d, tap]
     return i0
 
 
@@ -114,8 +115,8 @@ def metacal_spectra(
         Extended indices of k = 0.
     dgrid : float
         Grid spacing 2 pi / Np of the padded transforms (rad / pixel).
-    coeffs : float (w, deg)
-        Polynomial coefficients of the interpolation kernel.
+    coeffs : float (deg, w)
+        Polynomial coefficients of the interpolation kernel (highest power first).
     set_mt : float (N, S, 2, 2)
         Pixel-frame ``M^T`` of each point set: the set is ``q = M^T k``.
     set_img_out, set_noise_out : int (S,)
@@ -150,7 +151,7 @@ def metacal_spectra(
     """
     n = ext.shape[0]
     nsets = set_mt.shape[1]
-    w = coeffs.shape[0]
+    w = coeffs.shape[1]
     hmax = kern.shape[2] - 1
     wx = np.empty(w)
     wy = np.empty(w)
@@ -160,98 +161,105 @@ def metacal_spectra(
     inv_d = 1.0 / dgrid
     # axis-aligned sets (q_x from kx only, q_y from ky only): weights tabulated per
     # column and row instead of per point
-    tab_x = np.empty((hmax + 1, w))
-    tab_y = np.empty((2 * hmax + 1, w))
-    tab_x0 = np.empty(hmax + 1, np.int64)
-    tab_y0 = np.empty(2 * hmax + 1, np.int64)
+    tab_x = np.empty((nsets, hmax + 1, w))
+    tab_y = np.empty((nsets, 2 * hmax + 1, w))
+    tab_x0 = np.empty((nsets, hmax + 1), np.int64)
+    tab_y0 = np.empty((nsets, 2 * hmax + 1), np.int64)
     for i in range(n):
         grid = ext[i]
         kmax2 = maxk2[i]
         ja, jb, jc, jd = jinv_t[i, 0, 0], jinv_t[i, 0, 1], jinv_t[i, 1, 0], jinv_t[i, 1, 1]
         ra, rb, rc, rd = rot_t[i, 0, 0], rot_t[i, 0, 1], rot_t[i, 1, 0], rot_t[i, 1, 1]
         for s in range(nsets):
-            ti = set_img_out[s]
-            tn = set_noise_out[s] if has_noise else -1
-            if ti < 0 and tn < 0:
-                continue
-            ma, mb = set_mt[i, s, 0, 0], set_mt[i, s, 0, 1]
-            mc, md = set_mt[i, s, 1, 0], set_mt[i, s, 1, 1]
-            separable = mb == 0.0 and mc == 0.0
-            if separable:
+            if set_mt[i, s, 0, 1] == 0.0 and set_mt[i, s, 1, 0] == 0.0:
+                ma = set_mt[i, s, 0, 0]
+                md = set_mt[i, s, 1, 1]
                 for ix in range(hmax + 1):
-                    tab_x0[ix] = _weights(ma * ix * dk_out * inv_d, coeffs, wx) + ox
-                    tab_x[ix] = wx
+                    tab_x0[s, ix] = _weights(ma * ix * dk_out * inv_d, coeffs, wx) + ox
+                    tab_x[s, ix] = wx
                 for iy in range(2 * hmax + 1):
-                    tab_y0[iy] = _weights(md * (iy - hmax) * dk_out * inv_d, coeffs, wy) + oy
-                    tab_y[iy] = wy
-            h = half[i]
-            for iy in range(hmax - h, hmax + h + 1):
-                jy = iy - hmax
-                ky = jy * dk_out
-                # wrapped target of (kx, ky) and of its Hermitian mirror: rows -pi and +pi
-                # both land on the Nyquist row (summed, as GalSim wraps)
-                row = jy % nout
-                mrow = (-jy) % nout
+                    tab_y0[s, iy] = _weights(md * (iy - hmax) * dk_out * inv_d, coeffs, wy) + oy
+                    tab_y[s, iy] = wy
+        h = half[i]
+        # rows outermost: every set gathers from nearly the same few grid rows for a
+        # given ky (the shears are small), so those rows stay in cache
+        for iy in range(hmax - h, hmax + h + 1):
+            jy = iy - hmax
+            ky = jy * dk_out
+            # wrapped target of (kx, ky) and of its Hermitian mirror: rows -pi and +pi
+            # both land on the Nyquist row (summed, as GalSim wraps)
+            row = jy % nout
+            mrow = (-jy) % nout
+            for s in range(nsets):
+                ti = set_img_out[s]
+                tn = set_noise_out[s] if has_noise else -1
+                if ti < 0 and tn < 0:
+                    continue
+                ma, mb = set_mt[i, s, 0, 0], set_mt[i, s, 0, 1]
+                mc, md = set_mt[i, s, 1, 0], set_mt[i, s, 1, 1]
+                separable = mb == 0.0 and mc == 0.0
                 for ix in range(h + 1):
-                    kx = ix * dk_out
-                    qx = ma * kx + mb * ky
-                    qy = mc * kx + md * ky
-                    ux = ja * qx + jb * qy
-                    uy = jc * qx + jd * qy
-                    if ux * ux + uy * uy > kmax2:
-                        continue
-                    g = kern[i, iy, ix]
-                    if separable:
-                        x0 = tab_x0[ix]
-                        y0 = tab_y0[iy]
-                        for c in range(w):
-                            wx[c] = tab_x[ix, c]
-                            wy[c] = tab_y[iy, c]
-                    else:
-                        x0 = _weights(qx * inv_d, coeffs, wx) + ox
-                        y0 = _weights(qy * inv_d, coeffs, wy) + oy
-                    va, vb, vc, ve = _gather(grid, y0, x0, wx, wy)
-                    if ti >= 0:
-                        if vb == 0:
-                            bad[i] = True
-                        else:
-                            z = va / vb
-                            _put(out, i, ti, row, mrow, ix, nout, nyq_sum,
-                                 z * g * ph_img_x[i, s, ix] * ph_img_y[i, s, iy])
-                    if tn < 0:
-                        continue
-                    px = ra * qx + rb * qy
-                    py = rc * qx + rd * qy
-                    if fused:
-                        e = ve
-                    else:
-                        # rotated PSF off the lattice: B(Q^T q), a second gather
-                        x1 = _weights(px * inv_d, coeffs, vx) + ox
-                        y1 = _weights(py * inv_d, coeffs, vy) + oy
-                        e_re = 0.0
-                        e_im = 0.0
-                        for r in range(w):
-                            se_re = 0.0
-                            se_im = 0.0
+                        kx = ix * dk_out
+                        qx = ma * kx + mb * ky
+                        qy = mc * kx + md * ky
+                        ux = ja * qx + jb * qy
+                        uy = jc * qx + jd * qy
+                        if ux * ux + uy * uy > kmax2:
+                            continue
+                        g = kern[i, iy, ix]
+                        if separable:
+                            x0 = tab_x0[s, ix]
+                            y0 = tab_y0[s, iy]
                             for c in range(w):
-                                se_re += vx[c] * grid[y1 + r, x1 + c, 2]
-                                se_im += vx[c] * grid[y1 + r, x1 + c, 3]
-                            e_re += vy[r] * se_re
-                            e_im += vy[r] * se_im
-                        e = complex(e_re, e_im)
-                    if e == 0:
-                        bad[i] = True
-                        continue
-                    z = vc / e
-                    if use_uhat:
-                        num = _uhat(qx, uhat_table, uhat_dk) * _uhat(qy, uhat_table, uhat_dk)
-                        dd = _uhat(px, uhat_table, uhat_dk) * _uhat(py, uhat_table, uhat_dk)
-                        if dd == 0.0:
+                                wx[c] = tab_x[s, ix, c]
+                                wy[c] = tab_y[s, iy, c]
+                        else:
+                            x0 = _weights(qx * inv_d, coeffs, wx) + ox
+                            y0 = _weights(qy * inv_d, coeffs, wy) + oy
+                        va, vb, vc, ve = _gather(grid, y0, x0, wx, wy)
+                        if ti >= 0:
+                            den = vb.real * vb.real + vb.imag * vb.imag
+                            if den == 0.0:
+                                bad[i] = True
+                            else:
+                                z = va * vb.conjugate() * (1.0 / den)
+                                _put(out, i, ti, row, mrow, ix, nout, nyq_sum,
+                                     z * g * ph_img_x[i, s, ix] * ph_img_y[i, s, iy])
+                        if tn < 0:
+                            continue
+                        px = ra * qx + rb * qy
+                        py = rc * qx + rd * qy
+                        if fused:
+                            e = ve
+                        else:
+                            # rotated PSF off the lattice: B(Q^T q), a second gather
+                            x1 = _weights(px * inv_d, coeffs, vx) + ox
+                            y1 = _weights(py * inv_d, coeffs, vy) + oy
+                            e_re = 0.0
+                            e_im = 0.0
+                            for r in range(w):
+                                se_re = 0.0
+                                se_im = 0.0
+                                for c in range(w):
+                                    se_re += vx[c] * grid[y1 + r, x1 + c, 2]
+                                    se_im += vx[c] * grid[y1 + r, x1 + c, 3]
+                                e_re += vy[r] * se_re
+                                e_im += vy[r] * se_im
+                            e = complex(e_re, e_im)
+                        den = e.real * e.real + e.imag * e.imag
+                        if den == 0.0:
                             bad[i] = True
                             continue
-                        z *= num / dd
-                    _put(out, i, tn, row, mrow, ix, nout, nyq_sum,
-                         z * g * ph_n_x[i, s, ix] * ph_n_y[i, s, iy])
+                        z = vc * e.conjugate() * (1.0 / den)
+                        if use_uhat:
+                            num = _uhat(qx, uhat_table, uhat_dk) * _uhat(qy, uhat_table, uhat_dk)
+                            dd = _uhat(px, uhat_table, uhat_dk) * _uhat(py, uhat_table, uhat_dk)
+                            if dd == 0.0:
+                                bad[i] = True
+                                continue
+                            z *= num / dd
+                        _put(out, i, tn, row, mrow, ix, nout, nyq_sum,
+                             z * g * ph_n_x[i, s, ix] * ph_n_y[i, s, iy])
 
 
 @nb.njit(cache=True)
@@ -268,8 +276,12 @@ def extend_grids(halves, trans, npad, oy, ox, out):
     ey_n = out.shape[1]
     ex_n = out.shape[2]
     nh = npad // 2
-    for ch in range(nch):
-        for i in range(n):
+    span = 2 * (oy + ox) + 2
+    wrap = np.empty(2 * span + 1, np.int64)  # v mod npad without integer division
+    for v in range(-span, span + 1):
+        wrap[v + span] = v % npad
+    for i in range(n):
+        for ch in range(nch):
             a, b = trans[ch, i, 0, 0], trans[ch, i, 0, 1]
             c, d = trans[ch, i, 1, 0], trans[ch, i, 1, 1]
             src = halves[ch, i]
@@ -277,9 +289,9 @@ def extend_grids(halves, trans, npad, oy, ox, out):
                 my = ey - oy
                 for ex in range(ex_n):
                     mx = ex - ox
-                    tx = (a * mx + b * my) % npad
-                    ty = (c * mx + d * my) % npad
+                    tx = wrap[a * mx + b * my + span]
+                    ty = wrap[c * mx + d * my + span]
                     if tx <= nh:
                         out[i, ey, ex, ch] = src[ty, tx]
                     else:
-                        out[i, ey, ex, ch] = src[(npad - ty) % npad, npad - tx].conjugate()
+                        out[i, ey, ex, ch] = src[wrap[span - ty], npad - tx].conjugate()
