@@ -15,7 +15,7 @@ from mcalflow.config import ESTIMATORS, KERNELS, MetacalConfig
 from mcalflow.metacal import get_metacal
 
 G = 0.02
-ENGINES = ("galsim",)
+ENGINES = ("galsim", "fourier")
 GEOMETRIES = {
     "diagonal48": (DIAGONAL, 48),
     "rotated-wcs48": (rotated_jacobian(), 48),

@@ -23,8 +23,10 @@ to ``Np = PAD_FACTOR * stamp`` (96 for 48x48) and transformed once; then
 ``A(q) = sum_m phi(q/dk - m) A~_m`` over the ``w x w`` nearest grid nodes. This is exact
 up to the aliases of the kernel's transform at ``x + Np``, which the 2x padding pushes
 beyond the kernel's main lobe (Barnett et al. 2019, FINUFFT): measured against w = 8,
-``KERNEL_WIDTH = 5`` leaves 6e-5 of the noise sigma in the metacal images (w = 6: 6e-6),
-below GalSim's own Quintic k interpolation (~1e-4). The PSF stamp is half the image's
+``KERNEL_WIDTH = 6`` leaves 6e-6 of the noise sigma in the metacal images and moves
+noiseless m by 3e-5 (responses amplify image errors by 1/(2 step) = 50, so w = 5, with
+6e-5, already biases m by 2.5e-4): below GalSim's own Quintic k interpolation (~1e-4
+of sigma, +-3e-5 in m). The PSF stamp is half the image's
 size, so it is oversampled ~4x and more accurate still (its transform is ~1e-4 at
 Nyquist and is divided by). Weights are Horner polynomials fitted to ``phi`` (no
 ``exp`` in the loop), tabulated per row/column when a set is axis-aligned. One forward
@@ -58,9 +60,10 @@ from mcalflow.metacal.kernels import Kernels
 
 #: zero-padding factor of the forward transforms (NUFFT oversampling)
 PAD_FACTOR = 2.0
-#: width (grid nodes per axis) of the k-space interpolation kernel: 5 gives images
-#: within 6e-5 of the noise sigma of the exact transform (6: 6e-6 for 15% more time)
-KERNEL_WIDTH = 5
+#: width (grid nodes per axis) of the k-space interpolation kernel: 6 leaves 6e-6 of
+#: the noise sigma in the images and 3e-5 in noiseless m; 5 is 15% faster but its
+#: 6e-5 image error, amplified 1/(2 step) in the response, biases m by 2.5e-4
+KERNEL_WIDTH = 6
 #: degree of the per-tap polynomial approximating the kernel
 POLY_DEGREE = 8
 #: objects per chunk (bounds the memory of the extended grids)
