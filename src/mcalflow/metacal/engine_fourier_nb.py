@@ -12,7 +12,7 @@ import numba as nb
 import numpy as np
 
 
-@nb.njit(cache=True, inline="always", fastmath=True)
+@nb.njit(cache=True, inline="always")
 def _weights(t, coeffs, out):
     """Kernel weights of the ``w`` grid nodes around grid coordinate ``t``.
 
@@ -58,7 +58,7 @@ def _put(out, i, t, row, mrow, ix, nout, nyq_sum, z):
         out[i, t, mrow, nout - ix] += z.conjugate()
 
 
-@nb.njit(cache=True, inline="always", fastmath=True)
+@nb.njit(cache=True, inline="always")
 def _gather(g, y0, x0, wx, wy):
     """``sum_{r,c} wy[r] wx[c] g[y0 + r, x0 + c]`` for the 4 interleaved complex channels.
 
@@ -93,7 +93,12 @@ def _gather(g, y0, x0, wx, wy):
     return complex(a0, a1), complex(a2, a3), complex(a4, a5), complex(a6, a7)
 
 
-@nb.njit(cache=True)
+# reassociation and contraction (FMA) let LLVM vectorise the tap sums; no nnan/ninf,
+# so a vanishing PSF transform is still detected
+_FAST = {"contract", "reassoc", "nsz", "arcp"}
+
+
+@nb.njit(cache=True, fastmath=_FAST)
 def metacal_spectra(
     ext, has_noise, fused, oy, ox, dgrid, coeffs,
     set_mt, set_img_out, set_noise_out, rot_t, ph_img_x, ph_img_y, ph_n_x, ph_n_y,
