@@ -204,67 +204,67 @@ def metacal_spectra(
                 mc, md = set_mt[i, s, 1, 0], set_mt[i, s, 1, 1]
                 separable = mb == 0.0 and mc == 0.0
                 for ix in range(h + 1):
-                        kx = ix * dk_out
-                        qx = ma * kx + mb * ky
-                        qy = mc * kx + md * ky
-                        ux = ja * qx + jb * qy
-                        uy = jc * qx + jd * qy
-                        if ux * ux + uy * uy > kmax2:
-                            continue
-                        g = kern[i, iy, ix]
-                        if separable:
-                            x0 = tab_x0[s, ix]
-                            y0 = tab_y0[s, iy]
-                            for c in range(w):
-                                wx[c] = tab_x[s, ix, c]
-                                wy[c] = tab_y[s, iy, c]
-                        else:
-                            x0 = _weights(qx * inv_d, coeffs, wx) + ox
-                            y0 = _weights(qy * inv_d, coeffs, wy) + oy
-                        va, vb, vc, ve = _gather(grid, y0, x0, wx, wy)
-                        if ti >= 0:
-                            den = vb.real * vb.real + vb.imag * vb.imag
-                            if den == 0.0:
-                                bad[i] = True
-                            else:
-                                z = va * vb.conjugate() * (1.0 / den)
-                                _put(out, i, ti, row, mrow, ix, nout, nyq_sum,
-                                     z * g * ph_img_x[i, s, ix] * ph_img_y[i, s, iy])
-                        if tn < 0:
-                            continue
-                        px = ra * qx + rb * qy
-                        py = rc * qx + rd * qy
-                        if fused:
-                            e = ve
-                        else:
-                            # rotated PSF off the lattice: B(Q^T q), a second gather
-                            x1 = _weights(px * inv_d, coeffs, vx) + ox
-                            y1 = _weights(py * inv_d, coeffs, vy) + oy
-                            e_re = 0.0
-                            e_im = 0.0
-                            for r in range(w):
-                                se_re = 0.0
-                                se_im = 0.0
-                                for c in range(w):
-                                    se_re += vx[c] * grid[y1 + r, x1 + c, 2]
-                                    se_im += vx[c] * grid[y1 + r, x1 + c, 3]
-                                e_re += vy[r] * se_re
-                                e_im += vy[r] * se_im
-                            e = complex(e_re, e_im)
-                        den = e.real * e.real + e.imag * e.imag
+                    kx = ix * dk_out
+                    qx = ma * kx + mb * ky
+                    qy = mc * kx + md * ky
+                    ux = ja * qx + jb * qy
+                    uy = jc * qx + jd * qy
+                    if ux * ux + uy * uy > kmax2:
+                        continue
+                    g = kern[i, iy, ix]
+                    if separable:
+                        x0 = tab_x0[s, ix]
+                        y0 = tab_y0[s, iy]
+                        for c in range(w):
+                            wx[c] = tab_x[s, ix, c]
+                            wy[c] = tab_y[s, iy, c]
+                    else:
+                        x0 = _weights(qx * inv_d, coeffs, wx) + ox
+                        y0 = _weights(qy * inv_d, coeffs, wy) + oy
+                    va, vb, vc, ve = _gather(grid, y0, x0, wx, wy)
+                    if ti >= 0:
+                        den = vb.real * vb.real + vb.imag * vb.imag
                         if den == 0.0:
                             bad[i] = True
+                        else:
+                            z = va * vb.conjugate() * (1.0 / den)
+                            _put(out, i, ti, row, mrow, ix, nout, nyq_sum,
+                                 z * g * ph_img_x[i, s, ix] * ph_img_y[i, s, iy])
+                    if tn < 0:
+                        continue
+                    px = ra * qx + rb * qy
+                    py = rc * qx + rd * qy
+                    if fused:
+                        e = ve
+                    else:
+                        # rotated PSF off the lattice: B(Q^T q), a second gather
+                        x1 = _weights(px * inv_d, coeffs, vx) + ox
+                        y1 = _weights(py * inv_d, coeffs, vy) + oy
+                        e_re = 0.0
+                        e_im = 0.0
+                        for r in range(w):
+                            se_re = 0.0
+                            se_im = 0.0
+                            for c in range(w):
+                                se_re += vx[c] * grid[y1 + r, x1 + c, 2]
+                                se_im += vx[c] * grid[y1 + r, x1 + c, 3]
+                            e_re += vy[r] * se_re
+                            e_im += vy[r] * se_im
+                        e = complex(e_re, e_im)
+                    den = e.real * e.real + e.imag * e.imag
+                    if den == 0.0:
+                        bad[i] = True
+                        continue
+                    z = vc * e.conjugate() * (1.0 / den)
+                    if use_uhat:
+                        num = _uhat(qx, uhat_table, uhat_dk) * _uhat(qy, uhat_table, uhat_dk)
+                        dd = _uhat(px, uhat_table, uhat_dk) * _uhat(py, uhat_table, uhat_dk)
+                        if dd == 0.0:
+                            bad[i] = True
                             continue
-                        z = vc * e.conjugate() * (1.0 / den)
-                        if use_uhat:
-                            num = _uhat(qx, uhat_table, uhat_dk) * _uhat(qy, uhat_table, uhat_dk)
-                            dd = _uhat(px, uhat_table, uhat_dk) * _uhat(py, uhat_table, uhat_dk)
-                            if dd == 0.0:
-                                bad[i] = True
-                                continue
-                            z *= num / dd
-                        _put(out, i, tn, row, mrow, ix, nout, nyq_sum,
-                             z * g * ph_n_x[i, s, ix] * ph_n_y[i, s, iy])
+                        z *= num / dd
+                    _put(out, i, tn, row, mrow, ix, nout, nyq_sum,
+                         z * g * ph_n_x[i, s, ix] * ph_n_y[i, s, iy])
 
 
 @nb.njit(cache=True)
