@@ -67,7 +67,7 @@ KERNEL_WIDTH = 6
 #: degree of the per-tap polynomial approximating the kernel
 POLY_DEGREE = 8
 #: objects per chunk (bounds the memory of the extended grids)
-CHUNK = 64
+CHUNK = 16
 #: minimum output FFT size beyond the stamp (real-space folding margin)
 OUT_MARGIN = 8
 #: alias the kx = -pi term into the Nyquist column (GalSim's Hermitian wrap)
