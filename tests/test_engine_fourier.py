@@ -7,9 +7,11 @@ stamp size. Tolerances (RMS image difference in units of the input noise sigma):
 - ``fitgauss``/``gauss``, diagonal WCS: 5e-4. Measured ~1e-4, which is GalSim's own
   error: GalSim with ``pad_factor=8`` moves by the same 1e-4 and lands 2-10x closer to
   this engine (its Quintic k interpolation of a 4x padded stamp is the limit).
-- rotated WCS: 3e-3. Measured ~1.8e-3; this engine matches a direct DTFT evaluation
-  of the same formula to 1e-5 there, and GalSim is stable to 1e-4 under padding, so
-  the remaining difference is in how GalSim draws non-diagonal WCS profiles.
+- rotated WCS: 3e-3. Measured ~1.8e-3, GalSim's: this engine matches a direct DTFT
+  evaluation of the same formula to 1e-5, while GalSim, on a non-axis-aligned WCS,
+  zeroes the Gaussian kernel's k image where it falls below ``kvalue_accuracy``
+  (1e-5, i.e. |k| > 10.7/arcsec here; not done on axis-aligned grids). Adding that
+  cut to the direct evaluation brings it to 4.6e-4 of GalSim.
 - ``symmetrize``: 5e-2. The kernel is a barely dilated PSF, so at Nyquist kernel/PSF
   is ~0.5 and the metacal image is dominated by the band edge, where GalSim's result
   depends on its own knobs: ``pad_factor=8`` alone moves it by 2e-2 (checked below).
