@@ -215,6 +215,12 @@ def _legendre(n: int) -> tuple[np.ndarray, np.ndarray]:
     return np.polynomial.legendre.leggauss(n)
 
 
+@lru_cache(maxsize=32)
+def _deapodisation(size: int, w: int, beta: float, npad: int) -> np.ndarray:
+    """``1 / phi_hat`` at the pixels of a stamp axis, relative to pixel ``size // 2``."""
+    return 1.0 / _es_hat(np.arange(size) - size // 2, w, beta, npad)
+
+
 def _es_hat(x: np.ndarray, w: int, beta: float, npad: int) -> np.ndarray:
     """Transform of the kernel (width w grid nodes of 2 pi / npad) at positions x (pixels)."""
     tau, wt = _legendre(200)
@@ -238,9 +244,7 @@ def _forward(arr: np.ndarray, npad: int, w: int, beta: float) -> np.ndarray:
     """Deapodised, zero-padded rfft2 of stamps, positions relative to pixel (ny//2, nx//2)."""
     n, ay, ax = arr.shape
     ry, rx = ay // 2, ax // 2
-    hy = _es_hat(np.arange(ay) - ry, w, beta, npad)
-    hx = _es_hat(np.arange(ax) - rx, w, beta, npad)
-    src = arr * (1.0 / np.outer(hy, hx))
+    src = arr * np.outer(_deapodisation(ay, w, beta, npad), _deapodisation(ax, w, beta, npad))
     # pixel (ry, rx) at grid origin: the four quadrants of the stamp go to the corners
     pad = np.zeros((n, npad, npad))
     pad[:, : ay - ry, : ax - rx] = src[:, ry:, rx:]
@@ -370,18 +374,16 @@ def _chunk(image, psf, jacobian, row0, col0, psf_row0, psf_col0, kernels, types,
     if noise is None or fused:
         neg = np.abs(set_mt[:, :, 0, 1]).max() * kreach
         ox = int(np.ceil(neg / dgrid)) + w // 2 + 2
-    halves = [img_half, psf_half]
-    eye = np.broadcast_to(np.eye(2, dtype=np.int64), (n, 2, 2))
-    trans = [eye, eye]
-    if noise is not None:
-        halves.append(noise_half)
-        trans.append(eye)
-    if fused:
-        halves.append(psf_half)
-        trans.append(np.round(rot_t).astype(np.int64))
     # 4 interleaved channels (unused ones zero) so every gather is one 8-double tap
-    ext = np.zeros((n, 2 * oy + 1, ox + oy + 1, 4), dtype=np.complex128)
-    extend_grids(np.stack(halves), np.ascontiguousarray(np.stack(trans)), npad, oy, ox, ext)
+    shape = (n, 2 * oy + 1, ox + oy + 1, 4)
+    ext = np.empty(shape, dtype=np.complex128) if fused else np.zeros(shape, np.complex128)
+    eye = np.ascontiguousarray(np.broadcast_to(np.eye(2, dtype=np.int64), (n, 2, 2)))
+    extend_grids(img_half, eye, 0, npad, oy, ox, ext)
+    extend_grids(psf_half, eye, 1, npad, oy, ox, ext)
+    if noise is not None:
+        extend_grids(noise_half, eye, 2, npad, oy, ox, ext)
+    if fused:
+        extend_grids(psf_half, np.round(rot_t).astype(np.int64), 3, npad, oy, ox, ext)
 
     # separable phases: object centre, PSF centre (both relative to the grids' reference
     # pixels) and the output sampling at the pixel centres

@@ -268,16 +268,15 @@ def metacal_spectra(
 
 
 @nb.njit(cache=True)
-def extend_grids(halves, trans, npad, oy, ox, out):
-    """Interleaved, periodically extended full k planes from rfft2 half planes.
+def extend_grids(half, trans, ch, npad, oy, ox, out):
+    """Fill channel ``ch`` of the interleaved, periodically extended full k planes.
 
-    ``out[i, e_y, e_x, ch]`` is channel ``ch``'s transform at ``T m`` with
-    ``m = (e_x - ox, e_y - oy)`` and ``T = trans[ch, i]`` (an integer matrix: the
-    identity, or a lattice rotation for the rotated PSF); the negative-kx half comes
-    from Hermitian symmetry.
+    ``out[i, e_y, e_x, ch]`` is the transform ``half[i]`` (an rfft2 half plane) at
+    ``T m`` with ``m = (e_x - ox, e_y - oy)`` and ``T = trans[i]`` (an integer matrix:
+    the identity, or a lattice rotation for the rotated PSF); the negative-kx half
+    comes from Hermitian symmetry.
     """
-    nch = halves.shape[0]
-    n = halves.shape[1]
+    n = half.shape[0]
     ey_n = out.shape[1]
     ex_n = out.shape[2]
     nh = npad // 2
@@ -286,17 +285,16 @@ def extend_grids(halves, trans, npad, oy, ox, out):
     for v in range(-span, span + 1):
         wrap[v + span] = v % npad
     for i in range(n):
-        for ch in range(nch):
-            a, b = trans[ch, i, 0, 0], trans[ch, i, 0, 1]
-            c, d = trans[ch, i, 1, 0], trans[ch, i, 1, 1]
-            src = halves[ch, i]
-            for ey in range(ey_n):
-                my = ey - oy
-                for ex in range(ex_n):
-                    mx = ex - ox
-                    tx = wrap[a * mx + b * my + span]
-                    ty = wrap[c * mx + d * my + span]
-                    if tx <= nh:
-                        out[i, ey, ex, ch] = src[ty, tx]
-                    else:
-                        out[i, ey, ex, ch] = src[wrap[span - ty], npad - tx].conjugate()
+        a, b = trans[i, 0, 0], trans[i, 0, 1]
+        c, d = trans[i, 1, 0], trans[i, 1, 1]
+        src = half[i]
+        for ey in range(ey_n):
+            my = ey - oy
+            for ex in range(ex_n):
+                mx = ex - ox
+                tx = wrap[a * mx + b * my + span]
+                ty = wrap[c * mx + d * my + span]
+                if tx <= nh:
+                    out[i, ey, ex, ch] = src[ty, tx]
+                else:
+                    out[i, ey, ex, ch] = src[wrap[span - ty], npad - tx].conjugate()
