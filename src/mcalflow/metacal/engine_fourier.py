@@ -245,13 +245,15 @@ def _forward(arr: np.ndarray, npad: int, w: int, beta: float) -> np.ndarray:
     n, ay, ax = arr.shape
     ry, rx = ay // 2, ax // 2
     src = arr * np.outer(_deapodisation(ay, w, beta, npad), _deapodisation(ax, w, beta, npad))
-    # pixel (ry, rx) at grid origin: the four quadrants of the stamp go to the corners
-    pad = np.zeros((n, npad, npad))
-    pad[:, : ay - ry, : ax - rx] = src[:, ry:, rx:]
-    pad[:, : ay - ry, npad - rx:] = src[:, ry:, :rx]
-    pad[:, npad - ry:, : ax - rx] = src[:, :ry, rx:]
-    pad[:, npad - ry:, npad - rx:] = src[:, :ry, :rx]
-    return sfft.rfft2(pad, workers=1)
+    # pixel (ry, rx) at the grid origin; the kx pass only over the stamp's rows
+    rows = np.zeros((n, ay, npad))
+    rows[:, :, : ax - rx] = src[:, :, rx:]
+    rows[:, :, npad - rx:] = src[:, :, :rx]
+    half = sfft.rfft(rows, axis=2, workers=1)
+    pad = np.zeros((n, npad, npad // 2 + 1), dtype=np.complex128)
+    pad[:, : ay - ry] = half[:, ry:]
+    pad[:, npad - ry:] = half[:, :ry]
+    return sfft.fft(pad, axis=1, workers=1, overwrite_x=True)
 
 
 def _ring_maxk(arr: np.ndarray) -> np.ndarray:
