@@ -118,7 +118,7 @@ def metacal_fourier(
     """
     image = np.asarray(image, dtype=np.float64)
     n, ny, nx = image.shape
-    out = np.zeros((len(types), n, ny, nx))
+    out = np.empty((len(types), n, ny, nx))  # every chunk writes its slice
     ok = np.ones(n, dtype=bool)
     if n == 0:
         return out, ok
