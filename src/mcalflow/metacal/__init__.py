@@ -94,21 +94,25 @@ def get_metacal(batch: StampBatch, config: MetacalConfig | None = None) -> Metac
     flags |= mflags
     flags[mfrac > config.max_mfrac] |= F.TOO_MANY_MASKED
 
-    images = np.zeros((len(config.types),) + image.shape)
     todo = np.flatnonzero(flags == 0)
     noise = None
-    if config.fixnoise:
-        noise = noise_fields(batch.weight, batch.ids, config.seed, batch.noise)
+    if config.fixnoise and len(todo):
+        noise = noise_fields(batch.weight[todo], batch.ids[todo], config.seed,
+                             None if batch.noise is None else batch.noise[todo])
     if len(todo):
-        sub = kernels.subset(todo)
         out, ok = _engine(config.engine)(
             image[todo], batch.psf[todo], batch.jacobian[todo], batch.row0[todo],
-            batch.col0[todo], batch.psf_row0[todo], batch.psf_col0[todo], sub,
-            config.types, config.step, None if noise is None else noise[todo],
+            batch.col0[todo], batch.psf_row0[todo], batch.psf_col0[todo],
+            kernels.subset(todo), config.types, config.step, noise,
         )
-        images[:, todo] = out
+        out[:, ~ok] = 0.0
         flags[todo[~ok]] |= F.METACAL_FAILURE
-        images[:, todo[~ok]] = 0.0
+    if len(todo) and len(todo) == len(batch):
+        images = out  # the common case: no copy of the (ntypes, N, ny, nx) stack
+    else:
+        images = np.zeros((len(config.types),) + image.shape)
+        if len(todo):
+            images[:, todo] = out
     if config.fixnoise:
         weight = 0.5 * weight
     return MetacalImages(types=config.types, images=images, weight=weight, kernels=kernels,

@@ -17,7 +17,9 @@ from mcalflow.metacal.fixnoise import NOISE_PSF_ROTATION_DEG
 from mcalflow.metacal.kernels import X_INTERPOLANT, Kernels, galsim_kernel
 from mcalflow.metacal.wcs import center_offset, galsim_wcs
 
-GSPARAMS = galsim.GSParams(maxk_threshold=1e-4, folding_threshold=1e-3)
+#: kvalue_accuracy well below GalSim's 1e-5: on a non-axis-aligned WCS GalSim zeroes
+#: k values below it, a visible (~1e-3 sigma) cut in the reconvolved image
+GSPARAMS = galsim.GSParams(maxk_threshold=1e-4, folding_threshold=1e-3, kvalue_accuracy=1e-8)
 
 
 def metacal_galsim(
@@ -85,7 +87,7 @@ def _one(image, psf, jac, row0, col0, psf_row0, psf_col0, kernels, i, types, ste
     if noise is not None:
         noise_psf = psf_ii.rotate(NOISE_PSF_ROTATION_DEG * galsim.degrees)
         paths.append((_deconvolved(noise, wcs, offset, noise_psf), -1.0))
-    canvas = galsim.Image(image.shape[1], image.shape[0], wcs=wcs)
+    canvas = galsim.Image(image.shape[1], image.shape[0], wcs=wcs, dtype=np.float64)
     for j, t in enumerate(types):
         s1, s2 = TYPE_SHEARS[t]
         total = np.zeros(image.shape)

@@ -186,7 +186,7 @@ def _draw_symmetrized(psf, jacobian, row0, col0, dilation, size) -> np.ndarray:
     )
     rotated = [psf_ii.rotate(a * galsim.degrees) for a in SYMMETRIZE_ANGLES_DEG]
     sym = galsim.Sum(rotated) / len(rotated)
-    out = galsim.Image(size, size, wcs=wcs)
+    out = galsim.Image(size, size, wcs=wcs, dtype=np.float64)
     sym.dilate(dilation).withFlux(1.0).drawImage(image=out, method="no_pixel")
     arr = out.array.copy()
     return arr / arr.sum()
