@@ -28,7 +28,7 @@ from mcalflow.metacal import get_metacal, make_kernels, psf_moments  # noqa: E40
 from mcalflow.metacal.fixnoise import noise_fields  # noqa: E402
 from mcalflow.metacal.missing import replace_masked  # noqa: E402
 from mcalflow.metacal.wcs import galsim_wcs  # noqa: E402
-from mcalflow.stamps import StampBatch  # noqa: E402
+from mcalflow.stamps import StampBatch, pixel_jacobian  # noqa: E402
 
 SCALE = 0.263
 PSF = galsim.Moffat(beta=3.5, fwhm=0.9).shear(g1=0.0, g2=0.025)
@@ -36,7 +36,7 @@ PSF = galsim.Moffat(beta=3.5, fwhm=0.9).shear(g1=0.0, g2=0.025)
 
 def make_batch(n: int, stamp: int = 48, sigma: float = 0.1, seed: int = 1) -> StampBatch:
     """Noisy exponential galaxies (S/N ~ 20-50), fixed Moffat PSF, diagonal WCS."""
-    jac = np.diag([SCALE, SCALE])
+    jac = pixel_jacobian(SCALE)
     wcs = galsim_wcs(jac)
     psf_img = PSF.drawImage(nx=25, ny=25, wcs=wcs).array
     rng = np.random.default_rng(seed)
