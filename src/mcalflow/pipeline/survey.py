@@ -103,8 +103,9 @@ def resolve_inputs(spec: RunSpec) -> tuple[list[str], dict[str, str] | None, tup
             raise ValueError("paired run needs a nonzero true shear (--shear g1 g2)")
     else:
         inputs, halves, shear = expand_inputs(spec.inputs), None, None
-    for path in inputs:
-        open_input(path)  # validates: missing file, truncated FITS, no psf ...
+    # opening validates: missing file, truncated FITS, no psf ...
+    if sum(len(open_input(path)) for path in inputs) == 0:
+        raise ValueError(f"no objects in the inputs {inputs}")
     return inputs, halves, shear
 
 
