@@ -272,3 +272,15 @@ def test_paired_simulation_through_the_cli(tmp_path, capsys):
     assert run["config"]["seed"] == 7 and run["npatch"] == 3
     halves = set(run["halves"].values())
     assert halves == {"plus", "minus"}
+
+
+def test_zarr_store_input_matches_meds(meds_path, tmp_path):
+    """A Zarr stamp store of the same objects gives the same catalog as the MEDS file."""
+    from mcalflow.io import MEDSFile, write_zarr
+
+    src = MEDSFile(meds_path)
+    write_zarr(str(tmp_path / "survey.zarr"), src.read_batch(0, len(src)))
+    _, zsums = _run(str(tmp_path / "survey.zarr"), tmp_path / "z")
+    _, msums = _run(meds_path, tmp_path / "m")
+    _assert_bitwise(_catalog(tmp_path / "z"), _catalog(tmp_path / "m"))
+    _assert_sums_equal(zsums, msums)
