@@ -34,6 +34,13 @@ FFT per image, noise and PSF serves every type; the PSF rotated for fixnoise is,
 lattice rotation (square pixels), the same grid re-indexed, else a second gather. The
 four grids are interleaved so that each tap reads 8 contiguous doubles.
 
+*Precision.* The forward transforms and the output spectra / inverse transforms are
+single precision (complex64): rounding ~1e-7 relative, 2e-7 of the noise sigma in the
+metacal images (4e-6 for ``symmetrize``), far below the kernel's 6e-6 and the 1/(2 step)
+amplification in the responses. The gathers and the per-point arithmetic (deconvolution,
+phases, kernel) stay double: a float32 tap sum is not faster in numba (no SIMD across the
+8 channels) and the conversions on load cost more than the halved memory saves.
+
 *Output.* The reconvolved spectrum is built directly on the output FFT grid (``nout``
 >= stamp + 8, the size GalSim picks for these stamps, so real-space folding is the same)
 with the kernel applied analytically (Gaussian) or as the exact DTFT of the kernel image
@@ -244,13 +251,14 @@ def _forward(arr: np.ndarray, npad: int, w: int, beta: float) -> np.ndarray:
     """Deapodised, zero-padded rfft2 of stamps, positions relative to pixel (ny//2, nx//2)."""
     n, ay, ax = arr.shape
     ry, rx = ay // 2, ax // 2
-    src = arr * np.outer(_deapodisation(ay, w, beta, npad), _deapodisation(ax, w, beta, npad))
+    deap = np.outer(_deapodisation(ay, w, beta, npad), _deapodisation(ax, w, beta, npad))
+    src = (arr * deap).astype(np.float32)  # single precision from here on
     # pixel (ry, rx) at the grid origin; the kx pass only over the stamp's rows
-    rows = np.zeros((n, ay, npad))
+    rows = np.zeros((n, ay, npad), np.float32)
     rows[:, :, : ax - rx] = src[:, :, rx:]
     rows[:, :, npad - rx:] = src[:, :, :rx]
     half = sfft.rfft(rows, axis=2, workers=1)
-    pad = np.zeros((n, npad, npad // 2 + 1), dtype=np.complex128)
+    pad = np.zeros((n, npad, npad // 2 + 1), dtype=np.complex64)
     pad[:, : ay - ry] = half[:, ry:]
     pad[:, npad - ry:] = half[:, :ry]
     return sfft.fft(pad, axis=1, workers=1, overwrite_x=True)
@@ -405,7 +413,7 @@ def _chunk(image, psf, jacobian, row0, col0, psf_row0, psf_col0, kernels, types,
     kern = _kernel_spectrum(kernels, pjac, jinv_t, kx, ky)
     table = _uhat_table()
 
-    spec = np.zeros((n, len(types), nout, nout // 2 + 1), dtype=np.complex128)
+    spec = np.zeros((n, len(types), nout, nout // 2 + 1), dtype=np.complex64)
     bad = np.zeros(n, dtype=bool)
     metacal_spectra(ext.view(np.float64), noise is not None, fused, oy, ox, dgrid, coeffs,
                     set_mt, img_out, noise_out, rot_t, ph_img_x, ph_img_y, ph_n_x, ph_n_y,
