@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 from simple_sims import noise_batch
 
 from mcalflow.config import MetacalConfig
@@ -50,13 +51,16 @@ def test_noise_independent_of_batching():
     assert np.array_equal(whole[:, 3:6], part)
 
 
-def test_data_noise_field_is_used_and_negation_negates_the_correction():
+@pytest.mark.parametrize("engine,rtol", [("galsim", 1e-12), ("fourier", 1e-5)])
+def test_data_noise_field_is_used_and_negation_negates_the_correction(engine, rtol):
+    """Linear in the field: exact for GalSim; to single-precision rounding for the
+    Fourier engine, which sums image and noise paths in k before one inverse FFT."""
     rng = np.random.default_rng(1)
     field = rng.normal(0, SIGMA, (3, 48, 48))
     base = noise_batch(3, SIGMA, noise=field)
     neg = noise_batch(3, SIGMA, noise=-field)
-    off = get_metacal(base, MetacalConfig(fixnoise=False)).images
-    plus = get_metacal(base, MetacalConfig(fixnoise=True)).images - off
-    minus = get_metacal(neg, MetacalConfig(fixnoise=True)).images - off
-    np.testing.assert_allclose(plus, -minus, atol=1e-12 * np.abs(plus).max())
+    off = get_metacal(base, MetacalConfig(fixnoise=False, engine=engine)).images
+    plus = get_metacal(base, MetacalConfig(fixnoise=True, engine=engine)).images - off
+    minus = get_metacal(neg, MetacalConfig(fixnoise=True, engine=engine)).images - off
+    np.testing.assert_allclose(plus, -minus, atol=rtol * np.abs(plus).max())
     assert np.abs(plus).max() > 0.1 * SIGMA

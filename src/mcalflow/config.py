@@ -53,7 +53,7 @@ class MetacalConfig:
     step: float = 0.01
     fixnoise: bool = True
     seed: int = 0
-    engine: str = "galsim"
+    engine: str = "fourier"
     types: tuple[str, ...] = TYPES
     symmetrize_mask: bool = False
     max_mfrac: float = 0.5
