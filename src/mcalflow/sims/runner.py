@@ -77,7 +77,8 @@ def _compute(func: Callable, ranges: Sequence[tuple[int, int]], pool: Executor |
     if pool is None:
         out = dask.compute(bag, scheduler="synchronous")[0]
     else:
-        out = dask.compute(bag, scheduler="processes", pool=pool)[0]
+        # chunksize=1: dask otherwise batches a wave of tasks into one process
+        out = dask.compute(bag, scheduler="processes", pool=pool, chunksize=1)[0]
     return sorted(out, key=lambda r: r["start"])
 
 
