@@ -29,7 +29,8 @@ noiseless m by 3e-5 (responses amplify image errors by 1/(2 step) = 50, so w = 5
 of sigma, +-3e-5 in m). The PSF stamp is half the image's
 size, so it is oversampled ~4x and more accurate still (its transform is ~1e-4 at
 Nyquist and is divided by). Weights are Horner polynomials fitted to ``phi`` (no
-``exp`` in the loop), tabulated per row/column when a set is axis-aligned. One forward
+``exp`` in the loop), tabulated per row/column when a set is axis-aligned (such a set is
+interpolated in two 1-d passes, kx then ky: ~3x fewer operations). One forward
 FFT per image, noise and PSF serves every type; the PSF rotated for fixnoise is, for a
 lattice rotation (square pixels), the same grid re-indexed, else a second gather. The
 four grids are interleaved so that each tap reads 8 contiguous doubles.

@@ -170,6 +170,10 @@ def metacal_spectra(
     tab_y = np.empty((nsets, 2 * hmax + 1, w))
     tab_x0 = np.empty((nsets, hmax + 1), np.int64)
     tab_y0 = np.empty((nsets, 2 * hmax + 1), np.int64)
+    # two-pass interpolation of axis-aligned sets: kx-interpolated grid rows, and the
+    # set's values on the drawn half plane (4 interleaved channels)
+    xrows = np.empty((ext.shape[1], hmax + 1, 8))
+    sep = np.empty((nsets, 2 * hmax + 1, hmax + 1, 8))
     for i in range(n):
         grid = ext[i]
         kmax2 = maxk2[i]
@@ -186,6 +190,52 @@ def metacal_spectra(
                     tab_y0[s, iy] = _weights(md * (iy - hmax) * dk_out * inv_d, coeffs, wy) + oy
                     tab_y[s, iy] = wy
         h = half[i]
+        # axis-aligned sets: the w x w gather factorises, so interpolate in two passes,
+        # kx first on every grid row the set reaches, then ky (a long contiguous sum):
+        # ~3x fewer operations than per-point gathers. Same sums in the same order.
+        for s in range(nsets):
+            if set_img_out[s] < 0 and (not has_noise or set_noise_out[s] < 0):
+                continue
+            if set_mt[i, s, 0, 1] != 0.0 or set_mt[i, s, 1, 0] != 0.0:
+                continue
+            ylo = tab_y0[s, hmax - h]
+            yhi = ylo
+            for iy in range(hmax - h, hmax + h + 1):
+                ylo = min(ylo, tab_y0[s, iy])
+                yhi = max(yhi, tab_y0[s, iy])
+            for yy in range(ylo, yhi + w):
+                for ix in range(h + 1):
+                    x0 = tab_x0[s, ix]
+                    s0 = s1 = s2 = s3 = s4 = s5 = s6 = s7 = 0.0
+                    for c in range(w):
+                        wc = tab_x[s, ix, c]
+                        s0 += wc * grid[yy, x0 + c, 0]
+                        s1 += wc * grid[yy, x0 + c, 1]
+                        s2 += wc * grid[yy, x0 + c, 2]
+                        s3 += wc * grid[yy, x0 + c, 3]
+                        s4 += wc * grid[yy, x0 + c, 4]
+                        s5 += wc * grid[yy, x0 + c, 5]
+                        s6 += wc * grid[yy, x0 + c, 6]
+                        s7 += wc * grid[yy, x0 + c, 7]
+                    xrows[yy, ix, 0] = s0
+                    xrows[yy, ix, 1] = s1
+                    xrows[yy, ix, 2] = s2
+                    xrows[yy, ix, 3] = s3
+                    xrows[yy, ix, 4] = s4
+                    xrows[yy, ix, 5] = s5
+                    xrows[yy, ix, 6] = s6
+                    xrows[yy, ix, 7] = s7
+            for iy in range(hmax - h, hmax + h + 1):
+                y0 = tab_y0[s, iy]
+                for ix in range(h + 1):
+                    for ch in range(8):
+                        sep[s, iy, ix, ch] = 0.0
+                for r in range(w):
+                    wr = tab_y[s, iy, r]
+                    yr = y0 + r
+                    for ix in range(h + 1):
+                        for ch in range(8):
+                            sep[s, iy, ix, ch] += wr * xrows[yr, ix, ch]
         # rows outermost: every set gathers from nearly the same few grid rows for a
         # given ky (the shears are small), so those rows stay in cache
         for iy in range(hmax - h, hmax + h + 1):
@@ -213,15 +263,14 @@ def metacal_spectra(
                         continue
                     g = kern[i, iy, ix]
                     if separable:
-                        x0 = tab_x0[s, ix]
-                        y0 = tab_y0[s, iy]
-                        for c in range(w):
-                            wx[c] = tab_x[s, ix, c]
-                            wy[c] = tab_y[s, iy, c]
+                        va = complex(sep[s, iy, ix, 0], sep[s, iy, ix, 1])
+                        vb = complex(sep[s, iy, ix, 2], sep[s, iy, ix, 3])
+                        vc = complex(sep[s, iy, ix, 4], sep[s, iy, ix, 5])
+                        ve = complex(sep[s, iy, ix, 6], sep[s, iy, ix, 7])
                     else:
                         x0 = _weights(qx * inv_d, coeffs, wx) + ox
                         y0 = _weights(qy * inv_d, coeffs, wy) + oy
-                    va, vb, vc, ve = _gather(grid, y0, x0, wx, wy)
+                        va, vb, vc, ve = _gather(grid, y0, x0, wx, wy)
                     if ti >= 0:
                         den = vb.real * vb.real + vb.imag * vb.imag
                         if den == 0.0:
