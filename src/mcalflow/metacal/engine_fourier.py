@@ -33,7 +33,10 @@ Nyquist and is divided by). Weights are Horner polynomials fitted to ``phi`` (no
 interpolated in two 1-d passes, kx then ky: ~3x fewer operations). One forward
 FFT per image, noise and PSF serves every type; the PSF rotated for fixnoise is, for a
 lattice rotation (square pixels), the same grid re-indexed, else a second gather. The
-four grids are interleaved so that each tap reads 8 contiguous doubles.
+four grids are interleaved (image, noise, PSF, rotated PSF) so that each tap reads 4
+contiguous doubles. The deconvolution ``conj(B) / |B|^2 K`` is computed once per group of
+objects with bitwise identical PSF, Jacobian and kernel (common in simulations and coadd
+cells) and reused: the same bits as recomputing it, so batch composition does not matter.
 
 *Precision.* The forward transforms and the output spectra / inverse transforms are
 single precision (complex64): rounding ~1e-7 relative, 2e-7 of the noise sigma in the
@@ -390,9 +393,9 @@ def _chunk(image, psf, jacobian, row0, col0, psf_row0, psf_col0, kernels, types,
     ext = np.empty(shape, dtype=np.complex128) if fused else np.zeros(shape, np.complex128)
     eye = np.ascontiguousarray(np.broadcast_to(np.eye(2, dtype=np.int64), (n, 2, 2)))
     extend_grids(img_half, eye, 0, npad, oy, ox, ext)
-    extend_grids(psf_half, eye, 1, npad, oy, ox, ext)
     if noise is not None:
-        extend_grids(noise_half, eye, 2, npad, oy, ox, ext)
+        extend_grids(noise_half, eye, 1, npad, oy, ox, ext)
+    extend_grids(psf_half, eye, 2, npad, oy, ox, ext)
     if fused:
         extend_grids(psf_half, np.round(rot_t).astype(np.int64), 3, npad, oy, ox, ext)
 
@@ -420,13 +423,28 @@ def _chunk(image, psf, jacobian, row0, col0, psf_row0, psf_col0, kernels, types,
                     set_mt, img_out, noise_out, rot_t, ph_img_x, ph_img_y, ph_n_x, ph_n_y,
                     kern, jinv_t,
                     maxk_psf**2, table, 1e-4, not conformal, nout, half, NYQUIST_SUM,
-                    spec, bad)
+                    _psf_groups(psf, pjac, kernels, half), spec, bad)
     # inverse: ky pass on the half plane, keep the stamp's rows, then the real kx pass
     cols = sfft.ifft(spec, axis=2, workers=1)[:, :, :ny]
     real = sfft.irfft(cols, n=nout, axis=3, workers=1)[..., :nx]
     ok &= ~bad & np.isfinite(real).all(axis=(1, 2, 3))
     real[~ok] = 0.0
     return np.transpose(real, (1, 0, 2, 3)), ok
+
+
+def _psf_groups(psf, pjac, kernels: Kernels, half) -> np.ndarray:
+    """Group index of each object: equal for bitwise equal PSF, Jacobian, kernel, band.
+
+    Everything the deconvolution stage of :func:`metacal_spectra` reads (the PSF maxk is
+    a function of the PSF image). Objects of a group share that stage.
+    """
+    kpar = kernels.sigma if kernels.image is None else kernels.image
+    keys = {}
+    group = np.empty(len(psf), np.int64)
+    for i in range(len(psf)):
+        key = (psf[i].tobytes(), pjac[i].tobytes(), np.asarray(kpar[i]).tobytes(), int(half[i]))
+        group[i] = keys.setdefault(key, len(keys))
+    return group
 
 
 def _is_conformal_rotation(rot: np.ndarray) -> bool:

@@ -59,38 +59,71 @@ def _put(out, i, t, row, mrow, ix, nout, nyq_sum, z):
 
 
 @nb.njit(cache=True, inline="always")
-def _gather(g, y0, x0, wx, wy):
-    """``sum_{r,c} wy[r] wx[c] g[y0 + r, x0 + c]`` for the 4 interleaved complex channels.
+def _gather2(g, y0, x0, wx, wy, off):
+    """``sum_{r,c} wy[r] wx[c] g[y0 + r, x0 + c, off:off + 4]``: two complex channels.
 
-    ``g`` is the float view (re, im of each channel adjacent), so each tap is one
-    broadcast weight times 8 contiguous doubles: a short SIMD-friendly loop.
+    ``g`` is the float view of one grid (re, im of each channel adjacent): each tap is
+    one broadcast weight times 4 contiguous doubles.
     """
     w = wx.shape[0]
-    a0 = a1 = a2 = a3 = a4 = a5 = a6 = a7 = 0.0
+    a0 = a1 = a2 = a3 = 0.0
     for r in range(w):
-        s0 = s1 = s2 = s3 = s4 = s5 = s6 = s7 = 0.0
+        s0 = s1 = s2 = s3 = 0.0
         yy = y0 + r
         for c in range(w):
             wc = wx[c]
             xx = x0 + c
-            s0 += wc * g[yy, xx, 0]
-            s1 += wc * g[yy, xx, 1]
-            s2 += wc * g[yy, xx, 2]
-            s3 += wc * g[yy, xx, 3]
-            s4 += wc * g[yy, xx, 4]
-            s5 += wc * g[yy, xx, 5]
-            s6 += wc * g[yy, xx, 6]
-            s7 += wc * g[yy, xx, 7]
+            s0 += wc * g[yy, xx, off]
+            s1 += wc * g[yy, xx, off + 1]
+            s2 += wc * g[yy, xx, off + 2]
+            s3 += wc * g[yy, xx, off + 3]
         wr = wy[r]
         a0 += wr * s0
         a1 += wr * s1
         a2 += wr * s2
         a3 += wr * s3
-        a4 += wr * s4
-        a5 += wr * s5
-        a6 += wr * s6
-        a7 += wr * s7
-    return complex(a0, a1), complex(a2, a3), complex(a4, a5), complex(a6, a7)
+    return complex(a0, a1), complex(a2, a3)
+
+
+@nb.njit(cache=True, inline="always")
+def _two_pass(grid, s, off, h, hmax, tab_x, tab_y, tab_x0, tab_y0, xrows, sep):
+    """Two complex channels (floats ``off:off + 4``) of an axis-aligned set, in two passes.
+
+    The ``w x w`` gather factorises: interpolate in kx on every grid row the set
+    reaches, then in ky (a long contiguous sum). Same sums, same order, ~3x fewer
+    operations than per-point gathers. ``sep[s, iy, ix, :]`` receives the 4 floats.
+    """
+    w = tab_x.shape[2]
+    ylo = tab_y0[s, hmax - h]
+    yhi = ylo
+    for iy in range(hmax - h, hmax + h + 1):
+        ylo = min(ylo, tab_y0[s, iy])
+        yhi = max(yhi, tab_y0[s, iy])
+    for yy in range(ylo, yhi + w):
+        for ix in range(h + 1):
+            x0 = tab_x0[s, ix]
+            s0 = s1 = s2 = s3 = 0.0
+            for c in range(w):
+                wc = tab_x[s, ix, c]
+                s0 += wc * grid[yy, x0 + c, off]
+                s1 += wc * grid[yy, x0 + c, off + 1]
+                s2 += wc * grid[yy, x0 + c, off + 2]
+                s3 += wc * grid[yy, x0 + c, off + 3]
+            xrows[yy, ix, 0] = s0
+            xrows[yy, ix, 1] = s1
+            xrows[yy, ix, 2] = s2
+            xrows[yy, ix, 3] = s3
+    for iy in range(hmax - h, hmax + h + 1):
+        y0 = tab_y0[s, iy]
+        for ix in range(h + 1):
+            for ch in range(4):
+                sep[s, iy, ix, ch] = 0.0
+        for r in range(w):
+            wr = tab_y[s, iy, r]
+            yr = y0 + r
+            for ix in range(h + 1):
+                for ch in range(4):
+                    sep[s, iy, ix, ch] += wr * xrows[yr, ix, ch]
 
 
 # reassociation and contraction (FMA) let LLVM vectorise the tap sums; no nnan/ninf,
@@ -102,20 +135,30 @@ _FAST = {"contract", "reassoc", "nsz", "arcp"}
 def metacal_spectra(
     ext, has_noise, fused, oy, ox, dgrid, coeffs,
     set_mt, set_img_out, set_noise_out, rot_t, ph_img_x, ph_img_y, ph_n_x, ph_n_y,
-    kern, jinv_t, maxk2, uhat_table, uhat_dk, use_uhat, nout, half, nyq_sum, out, bad,
+    kern, jinv_t, maxk2, uhat_table, uhat_dk, use_uhat, nout, half, nyq_sum,
+    group, out, bad,
 ):
     """Metacal spectra of every object and type on the output half plane.
+
+    Two stages per object. The *deconvolution stage* depends only on the PSF, the
+    Jacobian and the kernel: at every point of every set it gathers the PSF (and rotated
+    PSF) channels and stores ``D = conj(B) / |B|^2 * K`` for the image and noise paths
+    (zero beyond the PSF's maxk). The *object stage* gathers the image and noise
+    channels and adds ``A D`` times the centring phases. Objects of one ``group`` (same
+    PSF bytes, Jacobian and kernel, found by the caller) share the deconvolution
+    stage, which is computed once per group: bitwise the same as recomputing it, so an
+    object's output does not depend on the other objects of its batch.
 
     Parameters
     ----------
     ext : float (N, Ey, Ex, 8)
         Float view of the extended k grids, 4 interleaved complex channels: deapodised
-        image, PSF, noise and, when every ``Q`` is a lattice rotation, the PSF rotated
+        image, noise, PSF and, when every ``Q`` is a lattice rotation, the PSF rotated
         onto itself (``B[Q^T m]``, sharing the taps and weights of the others;
         otherwise ``B(Q^T q)`` is a second gather of the PSF channel). Channels
         without data are zero.
     has_noise, fused : bool
-        Whether channel 2 (noise) and channel 3 (rotated PSF) hold data.
+        Whether channel 1 (noise) and channel 3 (rotated PSF) hold data.
     oy, ox : int
         Extended indices of k = 0.
     dgrid : float
@@ -149,6 +192,8 @@ def metacal_spectra(
     nyq_sum : bool
         Add the mirrored kx = -pi term to the Nyquist column (aliasing) instead of
         leaving the half-plane value alone.
+    group : int (N,)
+        Objects with equal ``group`` have identical PSF, Jacobian, kernel and ``half``.
     out : complex (N, ntypes, nout, nout // 2 + 1)
         Accumulated spectra in FFT row order (rfft2 layout); must be zero on entry.
     bad : bool (N,)
@@ -171,80 +216,34 @@ def metacal_spectra(
     tab_x0 = np.empty((nsets, hmax + 1), np.int64)
     tab_y0 = np.empty((nsets, 2 * hmax + 1), np.int64)
     # two-pass interpolation of axis-aligned sets: kx-interpolated grid rows, and the
-    # set's values on the drawn half plane (4 interleaved channels)
-    xrows = np.empty((ext.shape[1], hmax + 1, 8))
-    sep = np.empty((nsets, 2 * hmax + 1, hmax + 1, 8))
-    for i in range(n):
+    # set's values on the drawn half plane (2 interleaved channels)
+    xrows = np.empty((ext.shape[1], hmax + 1, 4))
+    sep = np.empty((nsets, 2 * hmax + 1, hmax + 1, 4))
+    # deconvolution stage of the current group: image and noise paths per set and point
+    d_img = np.zeros((nsets, 2 * hmax + 1, hmax + 1), np.complex128)
+    d_n = np.zeros((nsets, 2 * hmax + 1, hmax + 1), np.complex128)
+    order = np.argsort(group, kind="mergesort")
+    last = -1
+    group_bad = False
+    for i in order:
         grid = ext[i]
-        kmax2 = maxk2[i]
-        ja, jb, jc, jd = jinv_t[i, 0, 0], jinv_t[i, 0, 1], jinv_t[i, 1, 0], jinv_t[i, 1, 1]
-        ra, rb, rc, rd = rot_t[i, 0, 0], rot_t[i, 0, 1], rot_t[i, 1, 0], rot_t[i, 1, 1]
-        for s in range(nsets):
-            if set_mt[i, s, 0, 1] == 0.0 and set_mt[i, s, 1, 0] == 0.0:
-                ma = set_mt[i, s, 0, 0]
-                md = set_mt[i, s, 1, 1]
-                for ix in range(hmax + 1):
-                    tab_x0[s, ix] = _weights(ma * ix * dk_out * inv_d, coeffs, wx) + ox
-                    tab_x[s, ix] = wx
-                for iy in range(2 * hmax + 1):
-                    tab_y0[s, iy] = _weights(md * (iy - hmax) * dk_out * inv_d, coeffs, wy) + oy
-                    tab_y[s, iy] = wy
         h = half[i]
-        # axis-aligned sets: the w x w gather factorises, so interpolate in two passes,
-        # kx first on every grid row the set reaches, then ky (a long contiguous sum):
-        # ~3x fewer operations than per-point gathers. Same sums in the same order.
-        for s in range(nsets):
-            if set_img_out[s] < 0 and (not has_noise or set_noise_out[s] < 0):
-                continue
-            if set_mt[i, s, 0, 1] != 0.0 or set_mt[i, s, 1, 0] != 0.0:
-                continue
-            ylo = tab_y0[s, hmax - h]
-            yhi = ylo
-            for iy in range(hmax - h, hmax + h + 1):
-                ylo = min(ylo, tab_y0[s, iy])
-                yhi = max(yhi, tab_y0[s, iy])
-            for yy in range(ylo, yhi + w):
-                for ix in range(h + 1):
-                    x0 = tab_x0[s, ix]
-                    s0 = s1 = s2 = s3 = s4 = s5 = s6 = s7 = 0.0
-                    for c in range(w):
-                        wc = tab_x[s, ix, c]
-                        s0 += wc * grid[yy, x0 + c, 0]
-                        s1 += wc * grid[yy, x0 + c, 1]
-                        s2 += wc * grid[yy, x0 + c, 2]
-                        s3 += wc * grid[yy, x0 + c, 3]
-                        s4 += wc * grid[yy, x0 + c, 4]
-                        s5 += wc * grid[yy, x0 + c, 5]
-                        s6 += wc * grid[yy, x0 + c, 6]
-                        s7 += wc * grid[yy, x0 + c, 7]
-                    xrows[yy, ix, 0] = s0
-                    xrows[yy, ix, 1] = s1
-                    xrows[yy, ix, 2] = s2
-                    xrows[yy, ix, 3] = s3
-                    xrows[yy, ix, 4] = s4
-                    xrows[yy, ix, 5] = s5
-                    xrows[yy, ix, 6] = s6
-                    xrows[yy, ix, 7] = s7
-            for iy in range(hmax - h, hmax + h + 1):
-                y0 = tab_y0[s, iy]
-                for ix in range(h + 1):
-                    for ch in range(8):
-                        sep[s, iy, ix, ch] = 0.0
-                for r in range(w):
-                    wr = tab_y[s, iy, r]
-                    yr = y0 + r
-                    for ix in range(h + 1):
-                        for ch in range(8):
-                            sep[s, iy, ix, ch] += wr * xrows[yr, ix, ch]
-        # rows outermost: every set gathers from nearly the same few grid rows for a
-        # given ky (the shears are small), so those rows stay in cache
-        for iy in range(hmax - h, hmax + h + 1):
-            jy = iy - hmax
-            ky = jy * dk_out
-            # wrapped target of (kx, ky) and of its Hermitian mirror: rows -pi and +pi
-            # both land on the Nyquist row (summed, as GalSim wraps)
-            row = jy % nout
-            mrow = (-jy) % nout
+        if group[i] != last:
+            last = group[i]
+            group_bad = False
+            kmax2 = maxk2[i]
+            ja, jb, jc, jd = jinv_t[i, 0, 0], jinv_t[i, 0, 1], jinv_t[i, 1, 0], jinv_t[i, 1, 1]
+            ra, rb, rc, rd = rot_t[i, 0, 0], rot_t[i, 0, 1], rot_t[i, 1, 0], rot_t[i, 1, 1]
+            for s in range(nsets):
+                if set_mt[i, s, 0, 1] == 0.0 and set_mt[i, s, 1, 0] == 0.0:
+                    ma = set_mt[i, s, 0, 0]
+                    md = set_mt[i, s, 1, 1]
+                    for ix in range(hmax + 1):
+                        tab_x0[s, ix] = _weights(ma * ix * dk_out * inv_d, coeffs, wx) + ox
+                        tab_x[s, ix] = wx
+                    for iy in range(2 * hmax + 1):
+                        tab_y0[s, iy] = _weights(md * (iy - hmax) * dk_out * inv_d, coeffs, wy) + oy
+                        tab_y[s, iy] = wy
             for s in range(nsets):
                 ti = set_img_out[s]
                 tn = set_noise_out[s] if has_noise else -1
@@ -253,67 +252,107 @@ def metacal_spectra(
                 ma, mb = set_mt[i, s, 0, 0], set_mt[i, s, 0, 1]
                 mc, md = set_mt[i, s, 1, 0], set_mt[i, s, 1, 1]
                 separable = mb == 0.0 and mc == 0.0
+                if separable:
+                    _two_pass(grid, s, 4, h, hmax, tab_x, tab_y, tab_x0, tab_y0, xrows, sep)
+                for iy in range(hmax - h, hmax + h + 1):
+                    ky = (iy - hmax) * dk_out
+                    for ix in range(h + 1):
+                        d_img[s, iy, ix] = 0.0
+                        d_n[s, iy, ix] = 0.0
+                        kx = ix * dk_out
+                        qx = ma * kx + mb * ky
+                        qy = mc * kx + md * ky
+                        ux = ja * qx + jb * qy
+                        uy = jc * qx + jd * qy
+                        if ux * ux + uy * uy > kmax2:
+                            continue
+                        g = kern[i, iy, ix]
+                        if separable:
+                            vb = complex(sep[s, iy, ix, 0], sep[s, iy, ix, 1])
+                            ve = complex(sep[s, iy, ix, 2], sep[s, iy, ix, 3])
+                        else:
+                            x0 = _weights(qx * inv_d, coeffs, wx) + ox
+                            y0 = _weights(qy * inv_d, coeffs, wy) + oy
+                            vb, ve = _gather2(grid, y0, x0, wx, wy, 4)
+                        if ti >= 0:
+                            den = vb.real * vb.real + vb.imag * vb.imag
+                            if den == 0.0:
+                                group_bad = True
+                            else:
+                                d_img[s, iy, ix] = vb.conjugate() * (1.0 / den) * g
+                        if tn < 0:
+                            continue
+                        px = ra * qx + rb * qy
+                        py = rc * qx + rd * qy
+                        if fused:
+                            e = ve
+                        else:
+                            # rotated PSF off the lattice: B(Q^T q), a second gather
+                            x1 = _weights(px * inv_d, coeffs, vx) + ox
+                            y1 = _weights(py * inv_d, coeffs, vy) + oy
+                            e_re = 0.0
+                            e_im = 0.0
+                            for r in range(w):
+                                se_re = 0.0
+                                se_im = 0.0
+                                for c in range(w):
+                                    se_re += vx[c] * grid[y1 + r, x1 + c, 4]
+                                    se_im += vx[c] * grid[y1 + r, x1 + c, 5]
+                                e_re += vy[r] * se_re
+                                e_im += vy[r] * se_im
+                            e = complex(e_re, e_im)
+                        den = e.real * e.real + e.imag * e.imag
+                        if den == 0.0:
+                            group_bad = True
+                            continue
+                        z = e.conjugate() * (1.0 / den) * g
+                        if use_uhat:
+                            num = _uhat(qx, uhat_table, uhat_dk) * _uhat(qy, uhat_table, uhat_dk)
+                            dd = _uhat(px, uhat_table, uhat_dk) * _uhat(py, uhat_table, uhat_dk)
+                            if dd == 0.0:
+                                group_bad = True
+                                continue
+                            z *= num / dd
+                        d_n[s, iy, ix] = z
+        if group_bad:
+            bad[i] = True
+        # object stage
+        for s in range(nsets):
+            ti = set_img_out[s]
+            tn = set_noise_out[s] if has_noise else -1
+            if ti < 0 and tn < 0:
+                continue
+            ma, mb = set_mt[i, s, 0, 0], set_mt[i, s, 0, 1]
+            mc, md = set_mt[i, s, 1, 0], set_mt[i, s, 1, 1]
+            separable = mb == 0.0 and mc == 0.0
+            if separable:
+                _two_pass(grid, s, 0, h, hmax, tab_x, tab_y, tab_x0, tab_y0, xrows, sep)
+            for iy in range(hmax - h, hmax + h + 1):
+                jy = iy - hmax
+                ky = jy * dk_out
+                # wrapped target of (kx, ky) and of its Hermitian mirror: rows -pi and +pi
+                # both land on the Nyquist row (summed, as GalSim wraps)
+                row = jy % nout
+                mrow = (-jy) % nout
                 for ix in range(h + 1):
-                    kx = ix * dk_out
-                    qx = ma * kx + mb * ky
-                    qy = mc * kx + md * ky
-                    ux = ja * qx + jb * qy
-                    uy = jc * qx + jd * qy
-                    if ux * ux + uy * uy > kmax2:
+                    di = d_img[s, iy, ix]
+                    dn = d_n[s, iy, ix]
+                    if di == 0.0 and dn == 0.0:
                         continue
-                    g = kern[i, iy, ix]
                     if separable:
                         va = complex(sep[s, iy, ix, 0], sep[s, iy, ix, 1])
-                        vb = complex(sep[s, iy, ix, 2], sep[s, iy, ix, 3])
-                        vc = complex(sep[s, iy, ix, 4], sep[s, iy, ix, 5])
-                        ve = complex(sep[s, iy, ix, 6], sep[s, iy, ix, 7])
+                        vc = complex(sep[s, iy, ix, 2], sep[s, iy, ix, 3])
                     else:
-                        x0 = _weights(qx * inv_d, coeffs, wx) + ox
-                        y0 = _weights(qy * inv_d, coeffs, wy) + oy
-                        va, vb, vc, ve = _gather(grid, y0, x0, wx, wy)
+                        kx = ix * dk_out
+                        x0 = _weights((ma * kx + mb * ky) * inv_d, coeffs, wx) + ox
+                        y0 = _weights((mc * kx + md * ky) * inv_d, coeffs, wy) + oy
+                        va, vc = _gather2(grid, y0, x0, wx, wy, 0)
                     if ti >= 0:
-                        den = vb.real * vb.real + vb.imag * vb.imag
-                        if den == 0.0:
-                            bad[i] = True
-                        else:
-                            z = va * vb.conjugate() * (1.0 / den)
-                            _put(out, i, ti, row, mrow, ix, nout, nyq_sum,
-                                 z * g * ph_img_x[i, s, ix] * ph_img_y[i, s, iy])
-                    if tn < 0:
-                        continue
-                    px = ra * qx + rb * qy
-                    py = rc * qx + rd * qy
-                    if fused:
-                        e = ve
-                    else:
-                        # rotated PSF off the lattice: B(Q^T q), a second gather
-                        x1 = _weights(px * inv_d, coeffs, vx) + ox
-                        y1 = _weights(py * inv_d, coeffs, vy) + oy
-                        e_re = 0.0
-                        e_im = 0.0
-                        for r in range(w):
-                            se_re = 0.0
-                            se_im = 0.0
-                            for c in range(w):
-                                se_re += vx[c] * grid[y1 + r, x1 + c, 2]
-                                se_im += vx[c] * grid[y1 + r, x1 + c, 3]
-                            e_re += vy[r] * se_re
-                            e_im += vy[r] * se_im
-                        e = complex(e_re, e_im)
-                    den = e.real * e.real + e.imag * e.imag
-                    if den == 0.0:
-                        bad[i] = True
-                        continue
-                    z = vc * e.conjugate() * (1.0 / den)
-                    if use_uhat:
-                        num = _uhat(qx, uhat_table, uhat_dk) * _uhat(qy, uhat_table, uhat_dk)
-                        dd = _uhat(px, uhat_table, uhat_dk) * _uhat(py, uhat_table, uhat_dk)
-                        if dd == 0.0:
-                            bad[i] = True
-                            continue
-                        z *= num / dd
-                    _put(out, i, tn, row, mrow, ix, nout, nyq_sum,
-                         z * g * ph_n_x[i, s, ix] * ph_n_y[i, s, iy])
+                        _put(out, i, ti, row, mrow, ix, nout, nyq_sum,
+                             va * di * ph_img_x[i, s, ix] * ph_img_y[i, s, iy])
+                    if tn >= 0:
+                        _put(out, i, tn, row, mrow, ix, nout, nyq_sum,
+                             vc * dn * ph_n_x[i, s, ix] * ph_n_y[i, s, iy])
 
 
 @nb.njit(cache=True)
