@@ -86,6 +86,54 @@ def _gather2(g, y0, x0, wx, wy, off):
 
 
 @nb.njit(cache=True, inline="always")
+def _row_weights(m0, m1, ky, h, dk_out, inv_d, coeffs, off, i0, frac, wt):
+    """Kernel weights along one output row for the coordinate ``q = m0 kx + m1 ky``.
+
+    ``i0[ix]`` is the first grid node (plus ``off``) and ``wt[tap, ix]`` the weight of
+    node ``i0 + tap`` at ``kx = ix dk_out``: the same Horner polynomials as
+    :func:`_weights`, evaluated with the row's points innermost so that they vectorise.
+    """
+    deg = coeffs.shape[0]
+    w = coeffs.shape[1]
+    for ix in range(h + 1):
+        t = (m0 * (ix * dk_out) + m1 * ky) * inv_d
+        j = np.ceil(t - 0.5 * w)
+        frac[ix] = t - j - 0.5 * w + 0.5
+        i0[ix] = int(j) + off
+    for tap in range(w):
+        c0 = coeffs[0, tap]
+        for ix in range(h + 1):
+            wt[tap, ix] = c0
+        for d in range(1, deg):
+            cd = coeffs[d, tap]
+            for ix in range(h + 1):
+                wt[tap, ix] = wt[tap, ix] * frac[ix] + cd
+
+
+@nb.njit(cache=True, inline="always")
+def _gather2t(g, y0, x0, wxt, wyt, ix, off):
+    """:func:`_gather2` with the weights of point ``ix`` from row tables ``w[tap, ix]``."""
+    w = wxt.shape[0]
+    a0 = a1 = a2 = a3 = 0.0
+    for r in range(w):
+        s0 = s1 = s2 = s3 = 0.0
+        yy = y0 + r
+        for c in range(w):
+            wc = wxt[c, ix]
+            xx = x0 + c
+            s0 += wc * g[yy, xx, off]
+            s1 += wc * g[yy, xx, off + 1]
+            s2 += wc * g[yy, xx, off + 2]
+            s3 += wc * g[yy, xx, off + 3]
+        wr = wyt[r, ix]
+        a0 += wr * s0
+        a1 += wr * s1
+        a2 += wr * s2
+        a3 += wr * s3
+    return complex(a0, a1), complex(a2, a3)
+
+
+@nb.njit(cache=True, inline="always")
 def _two_pass(grid, s, off, h, hmax, tab_x, tab_y, tab_x0, tab_y0, xrows, sep):
     """Two complex channels (floats ``off:off + 4``) of an axis-aligned set, in two passes.
 
@@ -222,6 +270,12 @@ def metacal_spectra(
     # deconvolution stage of the current group: image and noise paths per set and point
     d_img = np.zeros((nsets, 2 * hmax + 1, hmax + 1), np.complex128)
     d_n = np.zeros((nsets, 2 * hmax + 1, hmax + 1), np.complex128)
+    # per-row weights of non-axis-aligned sets
+    rx0 = np.empty(hmax + 1, np.int64)
+    ry0 = np.empty(hmax + 1, np.int64)
+    rfrac = np.empty(hmax + 1)
+    rwx = np.empty((w, hmax + 1))
+    rwy = np.empty((w, hmax + 1))
     order = np.argsort(group, kind="mergesort")
     last = -1
     group_bad = False
@@ -256,6 +310,9 @@ def metacal_spectra(
                     _two_pass(grid, s, 4, h, hmax, tab_x, tab_y, tab_x0, tab_y0, xrows, sep)
                 for iy in range(hmax - h, hmax + h + 1):
                     ky = (iy - hmax) * dk_out
+                    if not separable:
+                        _row_weights(ma, mb, ky, h, dk_out, inv_d, coeffs, ox, rx0, rfrac, rwx)
+                        _row_weights(mc, md, ky, h, dk_out, inv_d, coeffs, oy, ry0, rfrac, rwy)
                     for ix in range(h + 1):
                         d_img[s, iy, ix] = 0.0
                         d_n[s, iy, ix] = 0.0
@@ -271,9 +328,7 @@ def metacal_spectra(
                             vb = complex(sep[s, iy, ix, 0], sep[s, iy, ix, 1])
                             ve = complex(sep[s, iy, ix, 2], sep[s, iy, ix, 3])
                         else:
-                            x0 = _weights(qx * inv_d, coeffs, wx) + ox
-                            y0 = _weights(qy * inv_d, coeffs, wy) + oy
-                            vb, ve = _gather2(grid, y0, x0, wx, wy, 4)
+                            vb, ve = _gather2t(grid, ry0[ix], rx0[ix], rwx, rwy, ix, 4)
                         if ti >= 0:
                             den = vb.real * vb.real + vb.imag * vb.imag
                             if den == 0.0:
@@ -334,6 +389,9 @@ def metacal_spectra(
                 # both land on the Nyquist row (summed, as GalSim wraps)
                 row = jy % nout
                 mrow = (-jy) % nout
+                if not separable:
+                    _row_weights(ma, mb, ky, h, dk_out, inv_d, coeffs, ox, rx0, rfrac, rwx)
+                    _row_weights(mc, md, ky, h, dk_out, inv_d, coeffs, oy, ry0, rfrac, rwy)
                 for ix in range(h + 1):
                     di = d_img[s, iy, ix]
                     dn = d_n[s, iy, ix]
@@ -343,10 +401,7 @@ def metacal_spectra(
                         va = complex(sep[s, iy, ix, 0], sep[s, iy, ix, 1])
                         vc = complex(sep[s, iy, ix, 2], sep[s, iy, ix, 3])
                     else:
-                        kx = ix * dk_out
-                        x0 = _weights((ma * kx + mb * ky) * inv_d, coeffs, wx) + ox
-                        y0 = _weights((mc * kx + md * ky) * inv_d, coeffs, wy) + oy
-                        va, vc = _gather2(grid, y0, x0, wx, wy, 0)
+                        va, vc = _gather2t(grid, ry0[ix], rx0[ix], rwx, rwy, ix, 0)
                     if ti >= 0:
                         _put(out, i, ti, row, mrow, ix, nout, nyq_sum,
                              va * di * ph_img_x[i, s, ix] * ph_img_y[i, s, iy])
