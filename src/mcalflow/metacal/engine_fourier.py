@@ -65,7 +65,7 @@ import numpy as np
 import scipy.fft as sfft
 
 from mcalflow.config import TYPE_SHEARS
-from mcalflow.metacal.engine_fourier_nb import extend_grids, metacal_spectra
+from mcalflow.metacal.engine_fourier_nb import extend_all, metacal_spectra
 from mcalflow.metacal.fixnoise import NOISE_PSF_ROTATION_DEG
 from mcalflow.metacal.kernels import Kernels
 
@@ -388,16 +388,12 @@ def _chunk(image, psf, jacobian, row0, col0, psf_row0, psf_col0, kernels, types,
     if noise is None or fused:
         neg = np.abs(set_mt[:, :, 0, 1]).max() * kreach
         ox = int(np.ceil(neg / dgrid)) + w // 2 + 2
-    # 4 interleaved channels (unused ones zero) so every gather is one 8-double tap
+    # 4 interleaved channels (unused ones zero): image, noise, PSF, rotated PSF
     shape = (n, 2 * oy + 1, ox + oy + 1, 4)
-    ext = np.empty(shape, dtype=np.complex128) if fused else np.zeros(shape, np.complex128)
-    eye = np.ascontiguousarray(np.broadcast_to(np.eye(2, dtype=np.int64), (n, 2, 2)))
-    extend_grids(img_half, eye, 0, npad, oy, ox, ext)
-    if noise is not None:
-        extend_grids(noise_half, eye, 1, npad, oy, ox, ext)
-    extend_grids(psf_half, eye, 2, npad, oy, ox, ext)
-    if fused:
-        extend_grids(psf_half, np.round(rot_t).astype(np.int64), 3, npad, oy, ox, ext)
+    ext = np.empty(shape, dtype=np.complex128)
+    rot_int = np.round(rot_t).astype(np.int64) if fused else np.zeros((n, 2, 2), np.int64)
+    extend_all(img_half, img_half if noise_half is None else noise_half, psf_half,
+               noise is not None, fused, rot_int, npad, oy, ox, ext)
 
     # separable phases: object centre, PSF centre (both relative to the grids' reference
     # pixels) and the output sampling at the pixel centres

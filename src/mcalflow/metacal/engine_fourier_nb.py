@@ -411,15 +411,18 @@ def metacal_spectra(
 
 
 @nb.njit(cache=True)
-def extend_grids(half, trans, ch, npad, oy, ox, out):
-    """Fill channel ``ch`` of the interleaved, periodically extended full k planes.
+def extend_all(img, noise, psf, has_noise, fused, rot, npad, oy, ox, out):
+    """The interleaved, periodically extended full k planes, all channels in one pass.
 
-    ``out[i, e_y, e_x, ch]`` is the transform ``half[i]`` (an rfft2 half plane) at
-    ``T m`` with ``m = (e_x - ox, e_y - oy)`` and ``T = trans[i]`` (an integer matrix:
-    the identity, or a lattice rotation for the rotated PSF); the negative-kx half
-    comes from Hermitian symmetry.
+    ``out[i, e_y, e_x, ch]`` is a transform (an rfft2 half plane) at ``m = (e_x - ox,
+    e_y - oy)`` (the PSF of channel 3 at ``rot[i] m``, an integer lattice rotation); the
+    negative-kx half comes from Hermitian symmetry.
+
+    Channels: image, noise (zero unless ``has_noise``), PSF, and the PSF re-indexed by
+    the lattice rotation ``rot[i]`` (zero unless ``fused``). One pass writes each
+    extended node's 64 bytes at once instead of four strided passes.
     """
-    n = half.shape[0]
+    n = img.shape[0]
     ey_n = out.shape[1]
     ex_n = out.shape[2]
     nh = npad // 2
@@ -427,17 +430,32 @@ def extend_grids(half, trans, ch, npad, oy, ox, out):
     wrap = np.empty(2 * span + 1, np.int64)  # v mod npad without integer division
     for v in range(-span, span + 1):
         wrap[v + span] = v % npad
+    zero = 0j
     for i in range(n):
-        a, b = trans[i, 0, 0], trans[i, 0, 1]
-        c, d = trans[i, 1, 0], trans[i, 1, 1]
-        src = half[i]
+        a, b = rot[i, 0, 0], rot[i, 0, 1]
+        c, d = rot[i, 1, 0], rot[i, 1, 1]
         for ey in range(ey_n):
             my = ey - oy
             for ex in range(ex_n):
                 mx = ex - ox
-                tx = wrap[a * mx + b * my + span]
-                ty = wrap[c * mx + d * my + span]
+                tx = wrap[mx + span]
+                ty = wrap[my + span]
                 if tx <= nh:
-                    out[i, ey, ex, ch] = src[ty, tx]
+                    out[i, ey, ex, 0] = img[i, ty, tx]
+                    out[i, ey, ex, 1] = noise[i, ty, tx] if has_noise else zero
+                    out[i, ey, ex, 2] = psf[i, ty, tx]
                 else:
-                    out[i, ey, ex, ch] = src[wrap[span - ty], npad - tx].conjugate()
+                    ty = wrap[span - ty]
+                    tx = npad - tx
+                    out[i, ey, ex, 0] = img[i, ty, tx].conjugate()
+                    out[i, ey, ex, 1] = noise[i, ty, tx].conjugate() if has_noise else zero
+                    out[i, ey, ex, 2] = psf[i, ty, tx].conjugate()
+                if fused:
+                    tx = wrap[a * mx + b * my + span]
+                    ty = wrap[c * mx + d * my + span]
+                    if tx <= nh:
+                        out[i, ey, ex, 3] = psf[i, ty, tx]
+                    else:
+                        out[i, ey, ex, 3] = psf[i, wrap[span - ty], npad - tx].conjugate()
+                else:
+                    out[i, ey, ex, 3] = zero
