@@ -2,8 +2,11 @@
 
 Both engines run ``measure_batch`` (5 types, fixnoise, ``am``) on the same 48x48 noisy
 stamps; the floor is the time of the FFTs the Fourier engine cannot avoid (forward
-transforms of image, noise and PSF on its padded grid, one inverse per type). A second
-table splits the Fourier ``measure_batch`` into its steps, to show what dominates.
+transforms of image, noise and PSF on its padded grid, one inverse per type, in single
+precision as the engine does them). The benchmark PSF is the same for every object (the
+engine then shares its deconvolution stage); the "varying PSF" row gives every object its
+own PSF, the general case. Further tables split the Fourier ``measure_batch`` into its
+steps, to show what dominates.
 
     python benchmarks/bench_engine.py --n-galsim 200 --n 2000
 """
@@ -34,25 +37,38 @@ SCALE = 0.263
 PSF = galsim.Moffat(beta=3.5, fwhm=0.9).shear(g1=0.0, g2=0.025)
 
 
-def make_batch(n: int, stamp: int = 48, sigma: float = 0.1, seed: int = 1) -> StampBatch:
-    """Noisy exponential galaxies (S/N ~ 20-50), fixed Moffat PSF, diagonal WCS."""
+def make_batch(n: int, stamp: int = 48, sigma: float = 0.1, seed: int = 1,
+               vary_psf: bool = False) -> StampBatch:
+    """Noisy exponential galaxies (S/N ~ 20-50), Moffat PSF, diagonal WCS.
+
+    The PSF is the same for every object unless ``vary_psf``: then each object has its
+    own (FWHM 0.85-0.95", e2 0-0.05), so nothing PSF-dependent can be shared.
+    """
     jac = pixel_jacobian(SCALE)
     wcs = galsim_wcs(jac)
     psf_img = PSF.drawImage(nx=25, ny=25, wcs=wcs).array
     rng = np.random.default_rng(seed)
     images, row0, col0 = [], [], []
+    psfs = []
     for _ in range(n):
+        if vary_psf:
+            psf = galsim.Moffat(beta=3.5, fwhm=rng.uniform(0.85, 0.95)).shear(
+                g1=0.0, g2=rng.uniform(0.0, 0.05))
+            psfs.append(psf.drawImage(nx=25, ny=25, wcs=wcs).array)
+        else:
+            psf = PSF
         gal = galsim.Exponential(half_light_radius=rng.uniform(0.3, 0.7),
                                  flux=rng.uniform(25, 60))
         gal = gal.shear(g1=rng.uniform(-0.2, 0.2), g2=rng.uniform(-0.2, 0.2))
         dx, dy = rng.uniform(-0.5, 0.5, size=2)
-        img = galsim.Convolve(gal, PSF).drawImage(nx=stamp, ny=stamp, wcs=wcs,
+        img = galsim.Convolve(gal, psf).drawImage(nx=stamp, ny=stamp, wcs=wcs,
                                                   offset=(dx, dy)).array
         images.append(img + rng.normal(0, sigma, img.shape))
         row0.append((stamp - 1) / 2 + dy)
         col0.append((stamp - 1) / 2 + dx)
     images = np.array(images)
-    return StampBatch.from_arrays(images, np.full(images.shape, sigma**-2), psf_img,
+    return StampBatch.from_arrays(images, np.full(images.shape, sigma**-2),
+                                  np.array(psfs) if vary_psf else psf_img,
                                   jacobian=jac, row0=row0, col0=col0, ids=np.arange(n))
 
 
@@ -67,12 +83,15 @@ def timed(fn, *args, repeat: int = 1):
     return best, out
 
 
-def fft_floor(n: int, stamp: int, psf_size: int, ntypes: int) -> float:
-    """Seconds for the minimum FFTs of the Fourier engine on ``n`` objects."""
+def fft_floor(n: int, stamp: int, psf_size: int, ntypes: int, dtype=np.float32) -> float:
+    """Seconds for the minimum FFTs of the Fourier engine on ``n`` objects.
+
+    Single precision by default, as the engine's transforms are.
+    """
     npad = ef.good_fft_size(int(np.ceil(ef.PAD_FACTOR * max(stamp, psf_size))))
     nout = ef.good_fft_size(stamp + ef.OUT_MARGIN)
-    fwd = np.random.default_rng(0).normal(size=(n, npad, npad))
-    inv = sfft.rfft2(np.random.default_rng(1).normal(size=(n * ntypes, nout, nout)))
+    fwd = np.random.default_rng(0).normal(size=(n, npad, npad)).astype(dtype)
+    inv = sfft.rfft2(np.random.default_rng(1).normal(size=(n * ntypes, nout, nout)).astype(dtype))
     t_fwd, _ = timed(lambda: sfft.rfft2(fwd, workers=1), repeat=3)
     t_inv, _ = timed(lambda: sfft.irfft2(inv, s=(nout, nout), workers=1), repeat=3)
     return 3 * t_fwd + t_inv  # image, noise, PSF forward; one inverse per type
@@ -119,9 +138,12 @@ def main(argv=None) -> None:
 
     t_g, _ = timed(measure_batch, batch.subset(slice(0, args.n_galsim)), cfg_g)
     t_f, _ = timed(measure_batch, batch.subset(slice(0, args.n)), cfg_f, repeat=2)
+    vbatch = make_batch(args.n, vary_psf=True)
+    t_v, _ = timed(measure_batch, vbatch, cfg_f, repeat=2)
     t_floor = fft_floor(args.n, 48, 25, len(cfg_f.types))
     per = {"galsim measure_batch": t_g / args.n_galsim,
            "fourier measure_batch": t_f / args.n,
+           "  same, varying PSF": t_v / args.n,
            "FFT floor": t_floor / args.n}
     print(f"# kernel={args.kernel}, 48x48 stamps, 5 types + fixnoise + am, 1 core")
     print(f"{'':24s} {'ms/object':>10s} {'objects/s':>10s} {'vs galsim':>10s}")
@@ -131,12 +153,13 @@ def main(argv=None) -> None:
     print(f"fourier / FFT floor: {per['fourier measure_batch'] / per['FFT floor']:.1f}x")
 
     sub = batch.subset(slice(0, args.n))
-    parts = steps(sub, cfg_f)
-    total = sum(parts.values())
-    print(f"\n# fourier measure_batch by step ({args.n} objects)")
-    print(f"{'step':24s} {'ms/object':>10s} {'share':>7s}")
-    for name, sec in parts.items():
-        print(f"{name:24s} {1e3 * sec / args.n:10.3f} {100 * sec / total:6.1f}%")
+    for label, b in (("constant PSF", sub), ("varying PSF", vbatch)):
+        parts = steps(b, cfg_f)
+        total = sum(parts.values())
+        print(f"\n# fourier measure_batch by step ({args.n} objects, {label})")
+        print(f"{'step':24s} {'ms/object':>10s} {'share':>7s}")
+        for name, sec in parts.items():
+            print(f"{name:24s} {1e3 * sec / args.n:10.3f} {100 * sec / total:6.1f}%")
     sys.stdout.flush()
 
 
