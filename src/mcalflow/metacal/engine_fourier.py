@@ -359,12 +359,14 @@ def _chunk(image, psf, jacobian, row0, col0, psf_row0, psf_col0, kernels, types,
 
 
     img_half = _forward(image, npad, w, beta)
-    psf_half = _forward(psf, npad, w, beta)
+    # PSF work once per distinct PSF image (bitwise the same as per object)
+    psf_first, psf_index = _unique_stamps(psf)
+    psf_half = _forward(psf[psf_first], npad, w, beta)
     noise_half = None if noise is None else _forward(noise, npad, w, beta)
 
     # drawn k range: the output band, or up to the convolution's maxk when that exceeds
     # Nyquist (GalSim then draws further out and wraps, i.e. aliases, the k image)
-    maxk_psf_pix = _ring_maxk(psf)
+    maxk_psf_pix = _ring_maxk(psf[psf_first])[psf_index]
     smin, smax = _singular_values(pjac)
     maxk_psf = maxk_psf_pix / smax  # sky frame: GalSim's Deconvolve cut
     maxk_img = np.pi * (1 + 2 / good_fft_size(GALSIM_PAD * max(ny, nx))) / smax
@@ -392,8 +394,12 @@ def _chunk(image, psf, jacobian, row0, col0, psf_row0, psf_col0, kernels, types,
     shape = (n, 2 * oy + 1, ox + oy + 1, 4)
     ext = np.empty(shape, dtype=np.complex128)
     rot_int = np.round(rot_t).astype(np.int64) if fused else np.zeros((n, 2, 2), np.int64)
-    extend_all(img_half, img_half if noise_half is None else noise_half, psf_half,
-               noise is not None, fused, rot_int, npad, oy, ox, ext)
+    group = _psf_groups(psf, pjac, kernels, half)
+    # the PSF channels are read only by the first object of a group (deconvolution stage)
+    need_psf = np.zeros(n, dtype=bool)
+    need_psf[np.unique(group, return_index=True)[1]] = True
+    extend_all(img_half, img_half if noise_half is None else noise_half, psf_half, psf_index,
+               need_psf, noise is not None, fused, rot_int, npad, oy, ox, ext)
 
     # separable phases: object centre, PSF centre (both relative to the grids' reference
     # pixels) and the output sampling at the pixel centres
@@ -419,13 +425,26 @@ def _chunk(image, psf, jacobian, row0, col0, psf_row0, psf_col0, kernels, types,
                     set_mt, img_out, noise_out, rot_t, ph_img_x, ph_img_y, ph_n_x, ph_n_y,
                     kern, jinv_t,
                     maxk_psf**2, table, 1e-4, not conformal, nout, half, NYQUIST_SUM,
-                    _psf_groups(psf, pjac, kernels, half), spec, bad)
+                    group, spec, bad)
     # inverse: ky pass on the half plane, keep the stamp's rows, then the real kx pass
     cols = sfft.ifft(spec, axis=2, workers=1)[:, :, :ny]
     real = sfft.irfft(cols, n=nout, axis=3, workers=1)[..., :nx]
     ok &= ~bad & np.isfinite(real).all(axis=(1, 2, 3))
     real[~ok] = 0.0
     return np.transpose(real, (1, 0, 2, 3)), ok
+
+
+def _unique_stamps(arr) -> tuple[np.ndarray, np.ndarray]:
+    """First index of each distinct (bitwise) stamp, and each stamp's distinct index."""
+    keys = {}
+    first = []
+    index = np.empty(len(arr), np.int64)
+    for i in range(len(arr)):
+        j = keys.setdefault(arr[i].tobytes(), len(keys))
+        if j == len(first):
+            first.append(i)
+        index[i] = j
+    return np.array(first, np.int64), index
 
 
 def _psf_groups(psf, pjac, kernels: Kernels, half) -> np.ndarray:

@@ -411,7 +411,7 @@ def metacal_spectra(
 
 
 @nb.njit(cache=True)
-def extend_all(img, noise, psf, has_noise, fused, rot, npad, oy, ox, out):
+def extend_all(img, noise, psf, psf_index, need_psf, has_noise, fused, rot, npad, oy, ox, out):
     """The interleaved, periodically extended full k planes, all channels in one pass.
 
     ``out[i, e_y, e_x, ch]`` is a transform (an rfft2 half plane) at ``m = (e_x - ox,
@@ -420,7 +420,8 @@ def extend_all(img, noise, psf, has_noise, fused, rot, npad, oy, ox, out):
 
     Channels: image, noise (zero unless ``has_noise``), PSF, and the PSF re-indexed by
     the lattice rotation ``rot[i]`` (zero unless ``fused``). One pass writes each
-    extended node's 64 bytes at once instead of four strided passes.
+    extended node's 64 bytes at once instead of four strided passes. Object ``i``'s PSF is
+    ``psf[psf_index[i]]``; its PSF channels are left unwritten unless ``need_psf[i]``.
     """
     n = img.shape[0]
     ey_n = out.shape[1]
@@ -434,6 +435,8 @@ def extend_all(img, noise, psf, has_noise, fused, rot, npad, oy, ox, out):
     for i in range(n):
         a, b = rot[i, 0, 0], rot[i, 0, 1]
         c, d = rot[i, 1, 0], rot[i, 1, 1]
+        p = psf_index[i]
+        with_psf = need_psf[i]
         for ey in range(ey_n):
             my = ey - oy
             for ex in range(ex_n):
@@ -443,19 +446,23 @@ def extend_all(img, noise, psf, has_noise, fused, rot, npad, oy, ox, out):
                 if tx <= nh:
                     out[i, ey, ex, 0] = img[i, ty, tx]
                     out[i, ey, ex, 1] = noise[i, ty, tx] if has_noise else zero
-                    out[i, ey, ex, 2] = psf[i, ty, tx]
+                    if with_psf:
+                        out[i, ey, ex, 2] = psf[p, ty, tx]
                 else:
                     ty = wrap[span - ty]
                     tx = npad - tx
                     out[i, ey, ex, 0] = img[i, ty, tx].conjugate()
                     out[i, ey, ex, 1] = noise[i, ty, tx].conjugate() if has_noise else zero
-                    out[i, ey, ex, 2] = psf[i, ty, tx].conjugate()
+                    if with_psf:
+                        out[i, ey, ex, 2] = psf[p, ty, tx].conjugate()
+                if not with_psf:
+                    continue
                 if fused:
                     tx = wrap[a * mx + b * my + span]
                     ty = wrap[c * mx + d * my + span]
                     if tx <= nh:
-                        out[i, ey, ex, 3] = psf[i, ty, tx]
+                        out[i, ey, ex, 3] = psf[p, ty, tx]
                     else:
-                        out[i, ey, ex, 3] = psf[i, wrap[span - ty], npad - tx].conjugate()
+                        out[i, ey, ex, 3] = psf[p, wrap[span - ty], npad - tx].conjugate()
                 else:
                     out[i, ey, ex, 3] = zero
