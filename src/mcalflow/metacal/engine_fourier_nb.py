@@ -177,9 +177,10 @@ def _two_pass(grid, s, off, h, hmax, tab_x, tab_y, tab_x0, tab_y0, xrows, sep):
 # reassociation and contraction (FMA) let LLVM vectorise the tap sums; no nnan/ninf,
 # so a vanishing PSF transform is still detected
 _FAST = {"contract", "reassoc", "nsz", "arcp"}
+# error_model="numpy": no ZeroDivisionError branches (every divisor is tested first)
 
 
-@nb.njit(cache=True, fastmath=_FAST)
+@nb.njit(cache=True, fastmath=_FAST, error_model="numpy")
 def metacal_spectra(
     ext, has_noise, fused, oy, ox, dgrid, coeffs,
     set_mt, set_img_out, set_noise_out, rot_t, ph_img_x, ph_img_y, ph_n_x, ph_n_y,
