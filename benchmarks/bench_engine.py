@@ -112,8 +112,9 @@ def steps(batch: StampBatch, cfg: MetacalConfig) -> dict[str, float]:
     out["noise field"] = t
     t, _ = timed(lambda: ef.metacal_fourier(image, batch.psf, batch.jacobian, batch.row0,
                                             batch.col0, batch.psf_row0, batch.psf_col0, kern,
-                                            cfg.types, cfg.step, noise))
-    out["engine"] = t
+                                            cfg.types, cfg.step, noise), repeat=2)
+    out["engine"] = t  # best of 2, as the measure_batch rows (the first call of a process
+    # pays the page faults of its output stack: ~0.2 ms/object on a VM)
     mcal = get_metacal(batch, cfg)
     t, _ = timed(measure_types, batch, mcal, cfg)
     out["am (5 types)"] = t
