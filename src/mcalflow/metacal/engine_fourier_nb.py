@@ -248,7 +248,6 @@ def metacal_spectra(
     bad : bool (N,)
         Set where a deconvolution hit a zero PSF transform.
     """
-    n = ext.shape[0]
     nsets = set_mt.shape[1]
     w = coeffs.shape[1]
     hmax = kern.shape[2] - 1
