@@ -270,12 +270,14 @@ def metacal_spectra(
     # deconvolution stage of the current group: image and noise paths per set and point
     d_img = np.zeros((nsets, 2 * hmax + 1, hmax + 1), np.complex128)
     d_n = np.zeros((nsets, 2 * hmax + 1, hmax + 1), np.complex128)
-    # per-row weights of non-axis-aligned sets
-    rx0 = np.empty(hmax + 1, np.int64)
-    ry0 = np.empty(hmax + 1, np.int64)
+    # per-row weights of non-axis-aligned sets, for every set and row: computed by the
+    # deconvolution stage of a group, reused by the object stage of its members (the
+    # weights depend only on the Jacobian and the drawn range, part of the group key)
+    rx0 = np.empty((nsets, 2 * hmax + 1, hmax + 1), np.int64)
+    ry0 = np.empty((nsets, 2 * hmax + 1, hmax + 1), np.int64)
     rfrac = np.empty(hmax + 1)
-    rwx = np.empty((w, hmax + 1))
-    rwy = np.empty((w, hmax + 1))
+    rwx = np.empty((nsets, 2 * hmax + 1, w, hmax + 1))
+    rwy = np.empty((nsets, 2 * hmax + 1, w, hmax + 1))
     order = np.argsort(group, kind="mergesort")
     last = -1
     group_bad = False
@@ -311,8 +313,10 @@ def metacal_spectra(
                 for iy in range(hmax - h, hmax + h + 1):
                     ky = (iy - hmax) * dk_out
                     if not separable:
-                        _row_weights(ma, mb, ky, h, dk_out, inv_d, coeffs, ox, rx0, rfrac, rwx)
-                        _row_weights(mc, md, ky, h, dk_out, inv_d, coeffs, oy, ry0, rfrac, rwy)
+                        _row_weights(ma, mb, ky, h, dk_out, inv_d, coeffs, ox, rx0[s, iy],
+                                     rfrac, rwx[s, iy])
+                        _row_weights(mc, md, ky, h, dk_out, inv_d, coeffs, oy, ry0[s, iy],
+                                     rfrac, rwy[s, iy])
                     for ix in range(h + 1):
                         d_img[s, iy, ix] = 0.0
                         d_n[s, iy, ix] = 0.0
@@ -328,7 +332,8 @@ def metacal_spectra(
                             vb = complex(sep[s, iy, ix, 0], sep[s, iy, ix, 1])
                             ve = complex(sep[s, iy, ix, 2], sep[s, iy, ix, 3])
                         else:
-                            vb, ve = _gather2t(grid, ry0[ix], rx0[ix], rwx, rwy, ix, 4)
+                            vb, ve = _gather2t(grid, ry0[s, iy, ix], rx0[s, iy, ix], rwx[s, iy],
+                                               rwy[s, iy], ix, 4)
                         if ti >= 0:
                             den = vb.real * vb.real + vb.imag * vb.imag
                             if den == 0.0:
@@ -389,9 +394,6 @@ def metacal_spectra(
                 # both land on the Nyquist row (summed, as GalSim wraps)
                 row = jy % nout
                 mrow = (-jy) % nout
-                if not separable:
-                    _row_weights(ma, mb, ky, h, dk_out, inv_d, coeffs, ox, rx0, rfrac, rwx)
-                    _row_weights(mc, md, ky, h, dk_out, inv_d, coeffs, oy, ry0, rfrac, rwy)
                 for ix in range(h + 1):
                     di = d_img[s, iy, ix]
                     dn = d_n[s, iy, ix]
@@ -401,7 +403,8 @@ def metacal_spectra(
                         va = complex(sep[s, iy, ix, 0], sep[s, iy, ix, 1])
                         vc = complex(sep[s, iy, ix, 2], sep[s, iy, ix, 3])
                     else:
-                        va, vc = _gather2t(grid, ry0[ix], rx0[ix], rwx, rwy, ix, 0)
+                        va, vc = _gather2t(grid, ry0[s, iy, ix], rx0[s, iy, ix], rwx[s, iy],
+                                           rwy[s, iy], ix, 0)
                     if ti >= 0:
                         _put(out, i, ti, row, mrow, ix, nout, nyq_sum,
                              va * di * ph_img_x[i, s, ix] * ph_img_y[i, s, iy])
