@@ -284,3 +284,19 @@ def test_zarr_store_input_matches_meds(meds_path, tmp_path):
     _, msums = _run(meds_path, tmp_path / "m")
     _assert_bitwise(_catalog(tmp_path / "z"), _catalog(tmp_path / "m"))
     _assert_sums_equal(zsums, msums)
+
+
+def test_run_yaml_errors_are_clear(tmp_path):
+    from mcalflow.pipeline.cli import load_config
+
+    bad = tmp_path / "run.yaml"
+    bad.write_text("kernel: fitgauss\nkernal: gauss\n")
+    with pytest.raises(ValueError, match="unknown metacal config keys \\['kernal'\\]"):
+        load_config(str(bad), {})
+    bad.write_text("estimator: ml\n")
+    with pytest.raises(ValueError, match="unknown estimator 'ml'"):
+        load_config(str(bad), {})
+    good = tmp_path / "good.yaml"
+    good.write_text("kernel: symmetrize\nnpatch: 7\ncuts: 's2n > 5'\n")
+    cfg, run = load_config(str(good), {"seed": 9, "batch_size": None})
+    assert (cfg.kernel, cfg.seed, run["npatch"], run["cuts"]) == ("symmetrize", 9, 7, ["s2n > 5"])
