@@ -9,7 +9,6 @@ reads their stored sums instead of measuring again (resume).
 from __future__ import annotations
 
 import os
-import tempfile
 from dataclasses import dataclass
 
 import dask.bag as db
@@ -18,7 +17,7 @@ import pyarrow as pa
 
 from mcalflow.batch import measure_batch
 from mcalflow.config import MetacalConfig
-from mcalflow.io.catalog import part_name, write_part
+from mcalflow.io.catalog import part_name, write_atomic, write_part
 from mcalflow.io.inputs import open_input
 from mcalflow.stats.dask import aggregate
 from mcalflow.stats.patches import assign_patches, patches_from_groups
@@ -148,7 +147,7 @@ def run_part(part: Part, config: MetacalConfig, spec: SumsSpec) -> ShearSums:
     batch = open_input(part.input).read_batch(part.start, part.stop)
     table = spec.fill_patches(measure_batch(batch, config))
     sums = spec.sums(table, part.half)
-    _write_sums_atomic(sums, part.sums_path)
+    write_atomic(part.sums_path, sums.to_netcdf)
     write_part(table, part.path)
     return sums
 
@@ -161,18 +160,3 @@ def build_graph(parts: list[Part], config: MetacalConfig, spec: SumsSpec, split_
     return bag.map(run_part, config=config, spec=spec).reduction(
         aggregate, aggregate, split_every=split_every
     )
-
-
-def _write_sums_atomic(sums: ShearSums, path: str) -> None:
-    directory = os.path.dirname(os.path.abspath(path))
-    os.makedirs(directory, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=directory, prefix="." + os.path.basename(path) + ".",
-                               suffix=".tmp")
-    os.close(fd)
-    try:
-        sums.to_netcdf(tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-        raise

@@ -25,7 +25,7 @@ from mcalflow.stats.bias import paired_mc
 from mcalflow.stats.cuts import parse_cuts
 from mcalflow.stats.estimate import format_table
 from mcalflow.stats.patches import fit_patch_centers
-from mcalflow.stats.sums import DEFAULT_CUTS, ShearSums
+from mcalflow.stats.sums import DEFAULT_CUTS, ShearSums, required_columns
 
 RUN_JSON = "run.json"
 #: columns of the per-cut table printed by `mcalflow run` / `summarize`
@@ -156,7 +156,7 @@ def run_survey(spec: RunSpec, client=None, progress: bool = True) -> dict:
     centers = sky_patch_centers(inputs, spec.npatch)
     sums_spec = SumsSpec(cuts=tuple(spec.cuts), npatch=spec.npatch, step=spec.config.step,
                          centers=centers)
-    _write_run_json(spec, inputs, halves, shear)
+    _write_run_json(spec, inputs, halves, shear, parts)
     n_obj = sum(p.stop - p.start for p in parts)
     print(f"mcalflow run: {len(inputs)} inputs, {n_obj} objects, {len(parts)} parts "
           f"({n_done} already complete)", flush=True)
@@ -261,7 +261,7 @@ def summarize_catalog(out: str, cuts, npatch: int | None = None) -> tuple[ShearS
     spec = SumsSpec(cuts=tuple(cuts), npatch=npatch or run["npatch"], step=run["config"]["step"])
     parse_cuts(list(cuts))
     halves = run.get("halves")
-    columns = _needed_columns(cuts)
+    columns = required_columns(list(cuts), patch="patch")
     total_sums = None
     for p in run["parts"]:
         table = read_catalog([os.path.join(out, "catalog", p["name"])], columns=columns)
@@ -269,17 +269,6 @@ def summarize_catalog(out: str, cuts, npatch: int | None = None) -> tuple[ShearS
         total_sums = s if total_sums is None else total_sums + s
     shear = tuple(run["shear"]) if run.get("shear") else None
     return total_sums, shear
-
-
-def _needed_columns(cuts) -> list[str]:
-    from mcalflow.config import TYPES
-    from mcalflow.stats.cuts import cut_columns
-
-    cols = set(cut_columns(list(cuts))) | {"patch"}
-    cols |= {f"e{i}_{t}" for i in (1, 2) for t in TYPES}
-    from mcalflow.schema import catalog_schema
-
-    return [c for c in catalog_schema().names if c in cols]
 
 
 def _part_status(out: str, run: dict) -> tuple[int, int]:
@@ -291,9 +280,7 @@ def _part_status(out: str, run: dict) -> tuple[int, int]:
     return sum(p.is_complete() for p in parts), len(parts)
 
 
-def _write_run_json(spec: RunSpec, inputs, halves, shear) -> None:
-    catalog_dir = os.path.join(spec.out, "catalog")
-    parts = plan_parts(inputs, catalog_dir, spec.batch_size, halves)
+def _write_run_json(spec: RunSpec, inputs, halves, shear, parts) -> None:
     run = {
         "inputs": inputs, "halves": halves, "shear": list(shear) if shear else None,
         "config": spec.config.to_dict(), "cuts": list(spec.cuts), "npatch": spec.npatch,
