@@ -16,6 +16,7 @@ import numpy as np
 from mcalflow.batch import measure_batch
 from mcalflow.config import MetacalConfig
 from mcalflow.stamps import StampBatch
+from mcalflow.stats.sums import ShearSums
 
 PIXEL_SCALE = 0.263
 STAMP = 48
@@ -69,21 +70,6 @@ def simulate_exponentials(
                                   ids=np.arange(n) + (seed << 20))
 
 
-def _shear_from_table(table, step: float, flag_ok=True) -> tuple[np.ndarray, np.ndarray]:
-    def col(name):
-        return table.column(name).to_numpy(zero_copy_only=False)
-
-    ok = np.ones(table.num_rows, dtype=bool)
-    for t in ("noshear", "1p", "1m", "2p", "2m"):
-        ok &= col(f"flags_{t}") == 0
-    e = np.array([col("e1_noshear")[ok].mean(), col("e2_noshear")[ok].mean()])
-    R = np.empty((2, 2))
-    for j, (p, m) in enumerate((("1p", "1m"), ("2p", "2m"))):
-        for i in range(2):
-            R[i, j] = (col(f"e{i + 1}_{p}")[ok] - col(f"e{i + 1}_{m}")[ok]).mean() / (2 * step)
-    return R, np.linalg.solve(R, e)
-
-
 def run_demo(n: int = 200, shear: float = 0.02, noise: float = 0.02, seed: int = 1) -> None:
     """Print R and the recovered shear for noiseless and noisy exponential galaxies."""
     n = 4 * max(1, n // 4)
@@ -100,9 +86,10 @@ def run_demo(n: int = 200, shear: float = 0.02, noise: float = 0.02, seed: int =
         t0 = time.perf_counter()
         table = measure_batch(batch, cfg)
         dt = (time.perf_counter() - t0) / n
-        R, g = _shear_from_table(table, cfg.step)
-        m = g[0] / sh[0] - 1
-        print(f"{label:<26}{R[0, 0]:8.4f}{R[1, 1]:8.4f}{g[0]:11.6f}{g[1]:11.6f}{m:11.2e}{dt:8.3f}")
+        est = ShearSums.from_table(table, cuts="flags == 0", step=cfg.step).estimate().iloc[0]
+        m = est["g1"] / sh[0] - 1
+        print(f"{label:<26}{est['R11']:8.4f}{est['R22']:8.4f}{est['g1']:11.6f}"
+              f"{est['g2']:11.6f}{m:11.2e}{dt:8.3f}")
 
 
 def register(sub) -> None:
