@@ -160,11 +160,23 @@ def test_per_object_failure_never_raises():
 
 
 def test_deterministic_and_batch_independent():
-    batch = noisy_batch(jacobian=rotated_jacobian(), n=5)
+    """An object's images are bitwise the same alone, in any batch, in any order."""
+    diag = noisy_batch(n=3)
+    rot = noisy_batch(jacobian=rotated_jacobian(), n=3, seed=12)
+    # mixed geometries: weights reused between neighbours (diag, diag), recomputed at
+    # the change (rot), and the rotated WCS takes the second-gather noise path
+    mixed = StampBatch.from_arrays(
+        np.concatenate([diag.image, rot.image]), np.concatenate([diag.weight, rot.weight]),
+        np.concatenate([diag.psf, rot.psf]), jacobian=np.concatenate([diag.jacobian, rot.jacobian]),
+        row0=np.concatenate([diag.row0, rot.row0]), col0=np.concatenate([diag.col0, rot.col0]),
+        noise=np.concatenate([diag.noise, rot.noise]))
     for kernel in ("fitgauss", "symmetrize"):
         cfg = MetacalConfig(kernel=kernel, engine="fourier")
-        a = get_metacal(batch, cfg).images
-        b = get_metacal(batch, cfg).images
-        assert np.array_equal(a, b)
-        part = get_metacal(batch.subset(slice(2, 5)), cfg).images
-        np.testing.assert_allclose(part, a[:, 2:5], rtol=0, atol=1e-12)
+        a = get_metacal(mixed, cfg).images
+        assert np.array_equal(a, get_metacal(mixed, cfg).images)
+        for i in range(len(mixed)):
+            alone = get_metacal(mixed.subset(slice(i, i + 1)), cfg).images
+            assert np.array_equal(alone[:, 0], a[:, i]), (kernel, i)
+        order = np.array([4, 1, 5, 0, 3, 2])
+        shuffled = get_metacal(mixed.subset(order), cfg).images
+        assert np.array_equal(shuffled, a[:, order])

@@ -33,17 +33,19 @@ Nyquist and is divided by). Weights are Horner polynomials fitted to ``phi`` (no
 interpolated in two 1-d passes, kx then ky: ~3x fewer operations). One forward
 FFT per image, noise and PSF serves every type; the PSF rotated for fixnoise is, for a
 lattice rotation (square pixels), the same grid re-indexed, else a second gather. The
-four grids are interleaved (image, noise, PSF, rotated PSF) so that each tap reads 4
-contiguous doubles. The deconvolution ``conj(B) / |B|^2 K`` is computed once per group of
-objects with bitwise identical PSF, Jacobian and kernel (common in simulations and coadd
-cells) and reused: the same bits as recomputing it, so batch composition does not matter.
+four grids are interleaved (image, noise, PSF, rotated PSF) so that one gather (8
+contiguous floats per tap) serves the image and noise paths of a type and their
+deconvolutions. Interpolation weights depend only on the Jacobian and the drawn range
+and are reused between consecutive objects that share them (simulations, coadd cells):
+the same values either way, so batch composition does not change an object's bits.
 
 *Precision.* The forward transforms and the output spectra / inverse transforms are
 single precision (complex64): rounding ~1e-7 relative, 2e-7 of the noise sigma in the
 metacal images (4e-6 for ``symmetrize``), far below the kernel's 6e-6 and the 1/(2 step)
-amplification in the responses. The gathers and the per-point arithmetic (deconvolution,
-phases, kernel) stay double: a float32 tap sum is not faster in numba (no SIMD across the
-8 channels) and the conversions on load cost more than the halved memory saves.
+amplification in the responses. The gathers read and sum in single precision too (the
+grids are what the float32 FFTs produced; sums of 36 positive weights add ~1e-7 relative);
+weights are evaluated in double and stored in single, and the per-point arithmetic
+(deconvolution, phases, kernel) is double.
 
 *Output.* The reconvolved spectrum is built directly on the output FFT grid (``nout``
 >= stamp + 8, the size GalSim picks for these stamps, so real-space folding is the same)
@@ -65,16 +67,12 @@ import numpy as np
 import scipy.fft as sfft
 
 from mcalflow.config import TYPE_SHEARS
-from mcalflow.metacal.engine_fourier_nb import extend_all, metacal_spectra
+from mcalflow.metacal.engine_fourier_nb import KERNEL_WIDTH, extend_all, metacal_spectra
 from mcalflow.metacal.fixnoise import NOISE_PSF_ROTATION_DEG
 from mcalflow.metacal.kernels import Kernels
 
 #: zero-padding factor of the forward transforms (NUFFT oversampling)
 PAD_FACTOR = 2.0
-#: width (grid nodes per axis) of the k-space interpolation kernel: 6 leaves 6e-6 of
-#: the noise sigma in the images and 3e-5 in noiseless m; 5 is 15% faster but its
-#: 6e-5 image error, amplified 1/(2 step) in the response, biases m by 2.5e-4
-KERNEL_WIDTH = 6
 #: degree of the per-tap polynomial approximating the kernel
 POLY_DEGREE = 8
 #: objects per chunk (bounds the memory of the extended grids)
@@ -377,8 +375,8 @@ def _chunk(image, psf, jacobian, row0, col0, psf_row0, psf_col0, kernels, types,
     half = np.maximum(half, nout // 2)
     hmax = int(half.max())
 
-    conformal = _is_conformal_rotation(rot)
-    fused = conformal and noise is not None
+    conformal = _is_conformal_rotation(rot)  # per object: batch mates must not matter
+    fused = conformal & (noise is not None)
     # reach of every gather (sets and rotated PSF) in grid nodes, for the extended grids;
     # the drawn half plane has kx >= 0, so few negative-kx nodes are needed unless the
     # rotated PSF is gathered separately
@@ -387,19 +385,18 @@ def _chunk(image, psf, jacobian, row0, col0, psf_row0, psf_col0, kernels, types,
     reach = max(reach, (np.abs(rot_t)[:, None] @ np.abs(set_mt)).sum(axis=3).max() * kreach)
     oy = int(np.ceil(reach / dgrid)) + w // 2 + 2
     ox = oy
-    if noise is None or fused:
+    if noise is None or fused.all():
         neg = np.abs(set_mt[:, :, 0, 1]).max() * kreach
         ox = int(np.ceil(neg / dgrid)) + w // 2 + 2
     # 4 interleaved channels (unused ones zero): image, noise, PSF, rotated PSF
-    shape = (n, 2 * oy + 1, ox + oy + 1, 4)
-    ext = np.empty(shape, dtype=np.complex128)
-    rot_int = np.round(rot_t).astype(np.int64) if fused else np.zeros((n, 2, 2), np.int64)
-    group = _psf_groups(psf, pjac, kernels, half)
-    # the PSF channels are read only by the first object of a group (deconvolution stage)
-    need_psf = np.zeros(n, dtype=bool)
-    need_psf[np.unique(group, return_index=True)[1]] = True
+    ext = np.empty((n, 2 * oy + 1, ox + oy + 1, 4), dtype=np.complex64)
+    rot_int = np.where(fused[:, None, None], np.round(rot_t), 0).astype(np.int64)
     extend_all(img_half, img_half if noise_half is None else noise_half, psf_half, psf_index,
-               need_psf, noise is not None, fused, rot_int, npad, oy, ox, ext)
+               noise is not None, fused, rot_int, npad, oy, ox, ext)
+    # interpolation weights depend on the Jacobian and drawn range only: reused from the
+    # previous object when those are bitwise equal
+    same_geometry = np.zeros(n, dtype=bool)
+    same_geometry[1:] = (pjac[1:] == pjac[:-1]).all(axis=(1, 2)) & (half[1:] == half[:-1])
 
     # separable phases: object centre, PSF centre (both relative to the grids' reference
     # pixels) and the output sampling at the pixel centres
@@ -421,11 +418,11 @@ def _chunk(image, psf, jacobian, row0, col0, psf_row0, psf_col0, kernels, types,
 
     spec = np.zeros((n, len(types), nout, nout // 2 + 1), dtype=np.complex64)
     bad = np.zeros(n, dtype=bool)
-    metacal_spectra(ext.view(np.float64), noise is not None, fused, oy, ox, dgrid, coeffs,
+    metacal_spectra(ext.view(np.float32), noise is not None, fused, oy, ox, dgrid, coeffs,
                     set_mt, img_out, noise_out, rot_t, ph_img_x, ph_img_y, ph_n_x, ph_n_y,
                     kern, jinv_t,
-                    maxk_psf**2, table, 1e-4, not conformal, nout, half, NYQUIST_SUM,
-                    group, spec, bad)
+                    maxk_psf**2, table, 1e-4, ~conformal, nout, half, NYQUIST_SUM,
+                    same_geometry, spec, bad)
     # inverse: ky pass on the half plane, keep the stamp's rows, then the real kx pass
     cols = sfft.ifft(spec, axis=2, workers=1)[:, :, :ny]
     real = sfft.irfft(cols, n=nout, axis=3, workers=1)[..., :nx]
@@ -447,25 +444,9 @@ def _unique_stamps(arr) -> tuple[np.ndarray, np.ndarray]:
     return np.array(first, np.int64), index
 
 
-def _psf_groups(psf, pjac, kernels: Kernels, half) -> np.ndarray:
-    """Group index of each object: equal for bitwise equal PSF, Jacobian, kernel, band.
-
-    Everything the deconvolution stage of :func:`metacal_spectra` reads (the PSF maxk is
-    a function of the PSF image). Objects of a group share that stage.
-    """
-    kpar = kernels.sigma if kernels.image is None else kernels.image
-    keys = {}
-    group = np.empty(len(psf), np.int64)
-    for i in range(len(psf)):
-        key = (psf[i].tobytes(), pjac[i].tobytes(), np.asarray(kpar[i]).tobytes(), int(half[i]))
-        group[i] = keys.setdefault(key, len(keys))
-    return group
-
-
-def _is_conformal_rotation(rot: np.ndarray) -> bool:
-    """True when every rotated PSF lies on the pixel lattice (so U cancels exactly)."""
-    r = np.round(rot)
-    return bool(np.allclose(rot, r, atol=1e-12))
+def _is_conformal_rotation(rot: np.ndarray) -> np.ndarray:
+    """Per object: True when the rotated PSF lies on the pixel lattice (U cancels exactly)."""
+    return np.isclose(rot, np.round(rot), rtol=0, atol=1e-12).all(axis=(1, 2))
 
 
 def _kernel_spectrum(kernels: Kernels, pjac, jinv_t, kx, ky) -> np.ndarray:

@@ -4,12 +4,25 @@ The arithmetic over plain arrays lives here; :mod:`engine_fourier` validates inp
 builds the grids and explains the method. Grids are stored "extended": the full
 (Hermitian-completed) k plane of each padded transform, repeated periodically over a
 margin, so a gather is a plain ``w x w`` window with no wrapping or branches.
+
+Gathers are single precision, like the transforms they read: the four interleaved
+complex channels of a node (image, noise, PSF, rotated PSF) are 8 floats, one SIMD
+register, so one gather serves both paths of a type; sums of 36 positive weights add
+~1e-7 relative rounding, the same as the float32 FFTs. Weights are computed in double
+and stored in single; the per-point arithmetic (deconvolution, kernel, phases) is double.
 """
 
 from __future__ import annotations
 
 import numba as nb
 import numpy as np
+
+#: width (grid nodes per axis) of the k-space interpolation kernel, a compile-time
+#: constant of the gathers (a fixed trip count lets LLVM unroll the tap loops: ~20%
+#: faster). 6 leaves 6e-6 of the noise sigma in the images and 3e-5 in noiseless m; 5 is
+#: 15% faster but its 6e-5 image error, amplified 1/(2 step) in the response, biases m
+#: by 2.5e-4
+KERNEL_WIDTH = 6
 
 
 @nb.njit(cache=True, inline="always")
@@ -18,18 +31,18 @@ def _weights(t, coeffs, out):
 
     Returns the index of the first node; ``out[l]`` is the weight of node ``i0 + l``.
     Each tap's weight is a polynomial in the centred fractional offset,
-    ``coeffs[d, l]`` (highest power first), evaluated by Horner for all taps at
-    once: much cheaper than ``exp(sqrt(.))`` and vectorisable over taps.
+    ``coeffs[d, l]`` (highest power first), evaluated by Horner (double precision):
+    much cheaper than ``exp(sqrt(.))``.
     """
     deg = coeffs.shape[0]
     w = coeffs.shape[1]
     i0 = int(np.ceil(t - 0.5 * w))
     x = t - i0 - 0.5 * w + 0.5  # in (-1/2, 1/2]
     for tap in range(w):
-        out[tap] = coeffs[0, tap]
-    for d in range(1, deg):
-        for tap in range(w):
-            out[tap] = out[tap] * x + coeffs[d, tap]
+        acc = coeffs[0, tap]
+        for d in range(1, deg):
+            acc = acc * x + coeffs[d, tap]
+        out[tap] = acc
     return i0
 
 
@@ -59,39 +72,64 @@ def _put(out, i, t, row, mrow, ix, nout, nyq_sum, z):
 
 
 @nb.njit(cache=True, inline="always")
-def _gather2(g, y0, x0, wx, wy, off):
-    """``sum_{r,c} wy[r] wx[c] g[y0 + r, x0 + c, off:off + 4]``: two complex channels.
+def _gather8(g, y0, x0, wxt, wyt, ix):
+    """``sum_{r,c} wy[r] wx[c] g[y0 + r, x0 + c, 0:8]``, the 4 channels of a node at once.
 
-    ``g`` is the float view of one grid (re, im of each channel adjacent): each tap is
-    one broadcast weight times 4 contiguous doubles.
+    ``g`` is the float32 view of one grid (re, im of each channel adjacent) and the
+    weights of point ``ix`` are ``wxt[tap, ix]``, ``wyt[tap, ix]`` (row tables).
     """
-    w = wx.shape[0]
-    a0 = a1 = a2 = a3 = 0.0
+    w = KERNEL_WIDTH
+    a0 = a1 = a2 = a3 = a4 = a5 = a6 = a7 = np.float32(0.0)
     for r in range(w):
-        s0 = s1 = s2 = s3 = 0.0
+        s0 = s1 = s2 = s3 = s4 = s5 = s6 = s7 = np.float32(0.0)
         yy = y0 + r
         for c in range(w):
-            wc = wx[c]
+            wc = wxt[c, ix]
             xx = x0 + c
-            s0 += wc * g[yy, xx, off]
-            s1 += wc * g[yy, xx, off + 1]
-            s2 += wc * g[yy, xx, off + 2]
-            s3 += wc * g[yy, xx, off + 3]
-        wr = wy[r]
+            s0 += wc * g[yy, xx, 0]
+            s1 += wc * g[yy, xx, 1]
+            s2 += wc * g[yy, xx, 2]
+            s3 += wc * g[yy, xx, 3]
+            s4 += wc * g[yy, xx, 4]
+            s5 += wc * g[yy, xx, 5]
+            s6 += wc * g[yy, xx, 6]
+            s7 += wc * g[yy, xx, 7]
+        wr = wyt[r, ix]
         a0 += wr * s0
         a1 += wr * s1
         a2 += wr * s2
         a3 += wr * s3
-    return complex(a0, a1), complex(a2, a3)
+        a4 += wr * s4
+        a5 += wr * s5
+        a6 += wr * s6
+        a7 += wr * s7
+    return (complex(a0, a1), complex(a2, a3), complex(a4, a5), complex(a6, a7))
 
 
 @nb.njit(cache=True, inline="always")
-def _row_weights(m0, m1, ky, h, dk_out, inv_d, coeffs, off, i0, frac, wt):
+def _gather_psf(g, y0, x0, wx, wy):
+    """The PSF channel (floats 4, 5) alone at one point, weights ``wx``, ``wy``."""
+    w = KERNEL_WIDTH
+    a0 = a1 = np.float32(0.0)
+    for r in range(w):
+        s0 = s1 = np.float32(0.0)
+        yy = y0 + r
+        for c in range(w):
+            wc = wx[c]
+            s0 += wc * g[yy, x0 + c, 4]
+            s1 += wc * g[yy, x0 + c, 5]
+        a0 += wy[r] * s0
+        a1 += wy[r] * s1
+    return complex(a0, a1)
+
+
+@nb.njit(cache=True, inline="always")
+def _row_weights(m0, m1, ky, h, dk_out, inv_d, coeffs, off, i0, frac, acc, wt):
     """Kernel weights along one output row for the coordinate ``q = m0 kx + m1 ky``.
 
     ``i0[ix]`` is the first grid node (plus ``off``) and ``wt[tap, ix]`` the weight of
-    node ``i0 + tap`` at ``kx = ix dk_out``: the same Horner polynomials as
-    :func:`_weights`, evaluated with the row's points innermost so that they vectorise.
+    node ``i0 + tap`` at ``kx = ix dk_out``: the polynomials of :func:`_weights`,
+    evaluated in double (``acc``) with the row's points innermost so that they vectorise.
     """
     deg = coeffs.shape[0]
     w = coeffs.shape[1]
@@ -103,80 +141,80 @@ def _row_weights(m0, m1, ky, h, dk_out, inv_d, coeffs, off, i0, frac, wt):
     for tap in range(w):
         c0 = coeffs[0, tap]
         for ix in range(h + 1):
-            wt[tap, ix] = c0
+            acc[ix] = c0
         for d in range(1, deg):
             cd = coeffs[d, tap]
             for ix in range(h + 1):
-                wt[tap, ix] = wt[tap, ix] * frac[ix] + cd
+                acc[ix] = acc[ix] * frac[ix] + cd
+        for ix in range(h + 1):
+            wt[tap, ix] = acc[ix]
 
 
 @nb.njit(cache=True, inline="always")
-def _gather2t(g, y0, x0, wxt, wyt, ix, off):
-    """:func:`_gather2` with the weights of point ``ix`` from row tables ``w[tap, ix]``."""
-    w = wxt.shape[0]
-    a0 = a1 = a2 = a3 = 0.0
-    for r in range(w):
-        s0 = s1 = s2 = s3 = 0.0
-        yy = y0 + r
-        for c in range(w):
-            wc = wxt[c, ix]
-            xx = x0 + c
-            s0 += wc * g[yy, xx, off]
-            s1 += wc * g[yy, xx, off + 1]
-            s2 += wc * g[yy, xx, off + 2]
-            s3 += wc * g[yy, xx, off + 3]
-        wr = wyt[r, ix]
-        a0 += wr * s0
-        a1 += wr * s1
-        a2 += wr * s2
-        a3 += wr * s3
-    return complex(a0, a1), complex(a2, a3)
-
-
-@nb.njit(cache=True, inline="always")
-def _two_pass(grid, s, off, h, hmax, tab_x, tab_y, tab_x0, tab_y0, xrows, sep):
-    """Two complex channels (floats ``off:off + 4``) of an axis-aligned set, in two passes.
+def _two_pass(grid, h, hmax, tab_x, tab_y, tab_x0, tab_y0, xrows, sep):
+    """All 4 channels of an axis-aligned set on the drawn half plane, in two passes.
 
     The ``w x w`` gather factorises: interpolate in kx on every grid row the set
-    reaches, then in ky (a long contiguous sum). Same sums, same order, ~3x fewer
-    operations than per-point gathers. ``sep[s, iy, ix, :]`` receives the 4 floats.
+    reaches, then in ky (a long contiguous sum): ~3x fewer operations than per-point
+    gathers. ``sep[iy, ix, :]`` receives the 8 floats of point ``(ix, iy)``.
     """
-    w = tab_x.shape[2]
-    ylo = tab_y0[s, hmax - h]
+    w = KERNEL_WIDTH
+    ylo = tab_y0[hmax - h]
     yhi = ylo
     for iy in range(hmax - h, hmax + h + 1):
-        ylo = min(ylo, tab_y0[s, iy])
-        yhi = max(yhi, tab_y0[s, iy])
+        ylo = min(ylo, tab_y0[iy])
+        yhi = max(yhi, tab_y0[iy])
     for yy in range(ylo, yhi + w):
         for ix in range(h + 1):
-            x0 = tab_x0[s, ix]
-            s0 = s1 = s2 = s3 = 0.0
+            x0 = tab_x0[ix]
+            s0 = s1 = s2 = s3 = s4 = s5 = s6 = s7 = np.float32(0.0)
             for c in range(w):
-                wc = tab_x[s, ix, c]
-                s0 += wc * grid[yy, x0 + c, off]
-                s1 += wc * grid[yy, x0 + c, off + 1]
-                s2 += wc * grid[yy, x0 + c, off + 2]
-                s3 += wc * grid[yy, x0 + c, off + 3]
+                wc = tab_x[ix, c]
+                s0 += wc * grid[yy, x0 + c, 0]
+                s1 += wc * grid[yy, x0 + c, 1]
+                s2 += wc * grid[yy, x0 + c, 2]
+                s3 += wc * grid[yy, x0 + c, 3]
+                s4 += wc * grid[yy, x0 + c, 4]
+                s5 += wc * grid[yy, x0 + c, 5]
+                s6 += wc * grid[yy, x0 + c, 6]
+                s7 += wc * grid[yy, x0 + c, 7]
             xrows[yy, ix, 0] = s0
             xrows[yy, ix, 1] = s1
             xrows[yy, ix, 2] = s2
             xrows[yy, ix, 3] = s3
+            xrows[yy, ix, 4] = s4
+            xrows[yy, ix, 5] = s5
+            xrows[yy, ix, 6] = s6
+            xrows[yy, ix, 7] = s7
     for iy in range(hmax - h, hmax + h + 1):
-        y0 = tab_y0[s, iy]
+        y0 = tab_y0[iy]
         for ix in range(h + 1):
-            for ch in range(4):
-                sep[s, iy, ix, ch] = 0.0
-        for r in range(w):
-            wr = tab_y[s, iy, r]
-            yr = y0 + r
-            for ix in range(h + 1):
-                for ch in range(4):
-                    sep[s, iy, ix, ch] += wr * xrows[yr, ix, ch]
+            s0 = s1 = s2 = s3 = s4 = s5 = s6 = s7 = np.float32(0.0)
+            for r in range(w):
+                wr = tab_y[iy, r]
+                yr = y0 + r
+                s0 += wr * xrows[yr, ix, 0]
+                s1 += wr * xrows[yr, ix, 1]
+                s2 += wr * xrows[yr, ix, 2]
+                s3 += wr * xrows[yr, ix, 3]
+                s4 += wr * xrows[yr, ix, 4]
+                s5 += wr * xrows[yr, ix, 5]
+                s6 += wr * xrows[yr, ix, 6]
+                s7 += wr * xrows[yr, ix, 7]
+            sep[iy, ix, 0] = s0
+            sep[iy, ix, 1] = s1
+            sep[iy, ix, 2] = s2
+            sep[iy, ix, 3] = s3
+            sep[iy, ix, 4] = s4
+            sep[iy, ix, 5] = s5
+            sep[iy, ix, 6] = s6
+            sep[iy, ix, 7] = s7
 
 
-# reassociation and contraction (FMA) let LLVM vectorise the tap sums; no nnan/ninf,
-# so a vanishing PSF transform is still detected
-_FAST = {"contract", "reassoc", "nsz", "arcp"}
+# contraction (FMA) only: no reassociation, so every sum is evaluated in source order and
+# an object's bits do not depend on how the compiler arranged its loops (reassociation
+# was also ~10% slower here); no nnan/ninf, so a vanishing PSF transform is still detected
+_FAST = {"contract"}
 # error_model="numpy": no ZeroDivisionError branches (every divisor is tested first)
 
 
@@ -185,29 +223,30 @@ def metacal_spectra(
     ext, has_noise, fused, oy, ox, dgrid, coeffs,
     set_mt, set_img_out, set_noise_out, rot_t, ph_img_x, ph_img_y, ph_n_x, ph_n_y,
     kern, jinv_t, maxk2, uhat_table, uhat_dk, use_uhat, nout, half, nyq_sum,
-    group, out, bad,
+    same_geometry, out, bad,
 ):
     """Metacal spectra of every object and type on the output half plane.
 
-    Two stages per object. The *deconvolution stage* depends only on the PSF, the
-    Jacobian and the kernel: at every point of every set it gathers the PSF (and rotated
-    PSF) channels and stores ``D = conj(B) / |B|^2 * K`` for the image and noise paths
-    (zero beyond the PSF's maxk). The *object stage* gathers the image and noise
-    channels and adds ``A D`` times the centring phases. Objects of one ``group`` (same
-    PSF bytes, Jacobian and kernel, found by the caller) share the deconvolution
-    stage, which is computed once per group: bitwise the same as recomputing it, so an
-    object's output does not depend on the other objects of its batch.
+    At every point ``q = M^T k`` of every set one gather reads all four channels; the
+    image path of the set's type adds ``A conj(B) / |B|^2 K`` and its noise path
+    ``C conj(E) / |E|^2 K`` (E: rotated PSF), both times the centring phases, zero
+    beyond the PSF's maxk. Interpolation weights depend only on the Jacobian and the
+    drawn range: they are reused from the previous object when ``same_geometry[i]``
+    (same values either way, so an object's output does not depend on its batch).
 
     Parameters
     ----------
-    ext : float (N, Ey, Ex, 8)
+    ext : float32 (N, Ey, Ex, 8)
         Float view of the extended k grids, 4 interleaved complex channels: deapodised
-        image, noise, PSF and, when every ``Q`` is a lattice rotation, the PSF rotated
+        image, noise, PSF and, when the object's ``Q`` is a lattice rotation, the PSF rotated
         onto itself (``B[Q^T m]``, sharing the taps and weights of the others;
         otherwise ``B(Q^T q)`` is a second gather of the PSF channel). Channels
         without data are zero.
-    has_noise, fused : bool
-        Whether channel 1 (noise) and channel 3 (rotated PSF) hold data.
+    has_noise : bool
+        Whether channel 1 (noise) holds data.
+    fused : bool (N,)
+        Whether channel 3 (rotated PSF) holds data (the object's ``Q`` is a lattice
+        rotation).
     oy, ox : int
         Extended indices of k = 0.
     dgrid : float
@@ -230,8 +269,9 @@ def metacal_spectra(
     maxk2 : float (N,)
         Squared sky-frame maxk of the PSF; the deconvolution is zero beyond it.
     uhat_table, uhat_dk, use_uhat :
-        x-interpolant transform; ``use_uhat`` when the rotated PSF is off the pixel
-        lattice so that the interpolant's transform does not cancel in the noise path.
+        x-interpolant transform; ``use_uhat[i]`` when object i's rotated PSF is off the
+        pixel lattice, so that the interpolant's transform does not cancel in its noise
+        path.
     nout : int
         Output FFT size.
     half : int (N,)
@@ -241,8 +281,8 @@ def metacal_spectra(
     nyq_sum : bool
         Add the mirrored kx = -pi term to the Nyquist column (aliasing) instead of
         leaving the half-plane value alone.
-    group : int (N,)
-        Objects with equal ``group`` have identical PSF, Jacobian, kernel and ``half``.
+    same_geometry : bool (N,)
+        Object ``i`` has the Jacobian and ``half`` of object ``i - 1``.
     out : complex (N, ntypes, nout, nout // 2 + 1)
         Accumulated spectra in FFT row order (rfft2 layout); must be zero on entry.
     bad : bool (N,)
@@ -251,132 +291,33 @@ def metacal_spectra(
     nsets = set_mt.shape[1]
     w = coeffs.shape[1]
     hmax = kern.shape[2] - 1
-    wx = np.empty(w)
-    wy = np.empty(w)
-    vx = np.empty(w)
-    vy = np.empty(w)
+    vx = np.empty(w, np.float32)
+    vy = np.empty(w, np.float32)
+    wk = np.empty(w)
     dk_out = 2.0 * np.pi / nout
     inv_d = 1.0 / dgrid
     # axis-aligned sets (q_x from kx only, q_y from ky only): weights tabulated per
-    # column and row instead of per point
-    tab_x = np.empty((nsets, hmax + 1, w))
-    tab_y = np.empty((nsets, 2 * hmax + 1, w))
+    # column and row, interpolated in two passes
+    tab_x = np.empty((nsets, hmax + 1, w), np.float32)
+    tab_y = np.empty((nsets, 2 * hmax + 1, w), np.float32)
     tab_x0 = np.empty((nsets, hmax + 1), np.int64)
     tab_y0 = np.empty((nsets, 2 * hmax + 1), np.int64)
-    # two-pass interpolation of axis-aligned sets: kx-interpolated grid rows, and the
-    # set's values on the drawn half plane (2 interleaved channels)
-    xrows = np.empty((ext.shape[1], hmax + 1, 4))
-    sep = np.empty((nsets, 2 * hmax + 1, hmax + 1, 4))
-    # deconvolution stage of the current group: image and noise paths per set and point
-    d_img = np.zeros((nsets, 2 * hmax + 1, hmax + 1), np.complex128)
-    d_n = np.zeros((nsets, 2 * hmax + 1, hmax + 1), np.complex128)
-    # per-row weights of non-axis-aligned sets, for every set and row: computed by the
-    # deconvolution stage of a group, reused by the object stage of its members (the
-    # weights depend only on the Jacobian and the drawn range, part of the group key)
+    xrows = np.empty((ext.shape[1], hmax + 1, 8), np.float32)
+    sep = np.empty((2 * hmax + 1, hmax + 1, 8), np.float32)
+    # other sets: weights per point, in row tables
     rx0 = np.empty((nsets, 2 * hmax + 1, hmax + 1), np.int64)
     ry0 = np.empty((nsets, 2 * hmax + 1, hmax + 1), np.int64)
     rfrac = np.empty(hmax + 1)
-    rwx = np.empty((nsets, 2 * hmax + 1, w, hmax + 1))
-    rwy = np.empty((nsets, 2 * hmax + 1, w, hmax + 1))
-    order = np.argsort(group, kind="mergesort")
-    last = -1
-    group_bad = False
-    for i in order:
+    racc = np.empty(hmax + 1)
+    rwx = np.empty((nsets, 2 * hmax + 1, w, hmax + 1), np.float32)
+    rwy = np.empty((nsets, 2 * hmax + 1, w, hmax + 1), np.float32)
+    for i in range(ext.shape[0]):
         grid = ext[i]
         h = half[i]
-        if group[i] != last:
-            last = group[i]
-            group_bad = False
-            kmax2 = maxk2[i]
-            ja, jb, jc, jd = jinv_t[i, 0, 0], jinv_t[i, 0, 1], jinv_t[i, 1, 0], jinv_t[i, 1, 1]
-            ra, rb, rc, rd = rot_t[i, 0, 0], rot_t[i, 0, 1], rot_t[i, 1, 0], rot_t[i, 1, 1]
-            for s in range(nsets):
-                if set_mt[i, s, 0, 1] == 0.0 and set_mt[i, s, 1, 0] == 0.0:
-                    ma = set_mt[i, s, 0, 0]
-                    md = set_mt[i, s, 1, 1]
-                    for ix in range(hmax + 1):
-                        tab_x0[s, ix] = _weights(ma * ix * dk_out * inv_d, coeffs, wx) + ox
-                        tab_x[s, ix] = wx
-                    for iy in range(2 * hmax + 1):
-                        tab_y0[s, iy] = _weights(md * (iy - hmax) * dk_out * inv_d, coeffs, wy) + oy
-                        tab_y[s, iy] = wy
-            for s in range(nsets):
-                ti = set_img_out[s]
-                tn = set_noise_out[s] if has_noise else -1
-                if ti < 0 and tn < 0:
-                    continue
-                ma, mb = set_mt[i, s, 0, 0], set_mt[i, s, 0, 1]
-                mc, md = set_mt[i, s, 1, 0], set_mt[i, s, 1, 1]
-                separable = mb == 0.0 and mc == 0.0
-                if separable:
-                    _two_pass(grid, s, 4, h, hmax, tab_x, tab_y, tab_x0, tab_y0, xrows, sep)
-                for iy in range(hmax - h, hmax + h + 1):
-                    ky = (iy - hmax) * dk_out
-                    if not separable:
-                        _row_weights(ma, mb, ky, h, dk_out, inv_d, coeffs, ox, rx0[s, iy],
-                                     rfrac, rwx[s, iy])
-                        _row_weights(mc, md, ky, h, dk_out, inv_d, coeffs, oy, ry0[s, iy],
-                                     rfrac, rwy[s, iy])
-                    for ix in range(h + 1):
-                        d_img[s, iy, ix] = 0.0
-                        d_n[s, iy, ix] = 0.0
-                        kx = ix * dk_out
-                        qx = ma * kx + mb * ky
-                        qy = mc * kx + md * ky
-                        ux = ja * qx + jb * qy
-                        uy = jc * qx + jd * qy
-                        if ux * ux + uy * uy > kmax2:
-                            continue
-                        g = kern[i, iy, ix]
-                        if separable:
-                            vb = complex(sep[s, iy, ix, 0], sep[s, iy, ix, 1])
-                            ve = complex(sep[s, iy, ix, 2], sep[s, iy, ix, 3])
-                        else:
-                            vb, ve = _gather2t(grid, ry0[s, iy, ix], rx0[s, iy, ix], rwx[s, iy],
-                                               rwy[s, iy], ix, 4)
-                        if ti >= 0:
-                            den = vb.real * vb.real + vb.imag * vb.imag
-                            if den == 0.0:
-                                group_bad = True
-                            else:
-                                d_img[s, iy, ix] = vb.conjugate() * (1.0 / den) * g
-                        if tn < 0:
-                            continue
-                        px = ra * qx + rb * qy
-                        py = rc * qx + rd * qy
-                        if fused:
-                            e = ve
-                        else:
-                            # rotated PSF off the lattice: B(Q^T q), a second gather
-                            x1 = _weights(px * inv_d, coeffs, vx) + ox
-                            y1 = _weights(py * inv_d, coeffs, vy) + oy
-                            e_re = 0.0
-                            e_im = 0.0
-                            for r in range(w):
-                                se_re = 0.0
-                                se_im = 0.0
-                                for c in range(w):
-                                    se_re += vx[c] * grid[y1 + r, x1 + c, 4]
-                                    se_im += vx[c] * grid[y1 + r, x1 + c, 5]
-                                e_re += vy[r] * se_re
-                                e_im += vy[r] * se_im
-                            e = complex(e_re, e_im)
-                        den = e.real * e.real + e.imag * e.imag
-                        if den == 0.0:
-                            group_bad = True
-                            continue
-                        z = e.conjugate() * (1.0 / den) * g
-                        if use_uhat:
-                            num = _uhat(qx, uhat_table, uhat_dk) * _uhat(qy, uhat_table, uhat_dk)
-                            dd = _uhat(px, uhat_table, uhat_dk) * _uhat(py, uhat_table, uhat_dk)
-                            if dd == 0.0:
-                                group_bad = True
-                                continue
-                            z *= num / dd
-                        d_n[s, iy, ix] = z
-        if group_bad:
-            bad[i] = True
-        # object stage
+        kmax2 = maxk2[i]
+        ja, jb, jc, jd = jinv_t[i, 0, 0], jinv_t[i, 0, 1], jinv_t[i, 1, 0], jinv_t[i, 1, 1]
+        ra, rb, rc, rd = rot_t[i, 0, 0], rot_t[i, 0, 1], rot_t[i, 1, 0], rot_t[i, 1, 1]
+        new_weights = i == 0 or not same_geometry[i]
         for s in range(nsets):
             ti = set_img_out[s]
             tn = set_noise_out[s] if has_noise else -1
@@ -386,7 +327,17 @@ def metacal_spectra(
             mc, md = set_mt[i, s, 1, 0], set_mt[i, s, 1, 1]
             separable = mb == 0.0 and mc == 0.0
             if separable:
-                _two_pass(grid, s, 0, h, hmax, tab_x, tab_y, tab_x0, tab_y0, xrows, sep)
+                if new_weights:
+                    for ix in range(hmax + 1):
+                        tab_x0[s, ix] = _weights(ma * ix * dk_out * inv_d, coeffs, wk) + ox
+                        for tap in range(w):
+                            tab_x[s, ix, tap] = wk[tap]
+                    for iy in range(2 * hmax + 1):
+                        tab_y0[s, iy] = _weights(md * (iy - hmax) * dk_out * inv_d, coeffs,
+                                                 wk) + oy
+                        for tap in range(w):
+                            tab_y[s, iy, tap] = wk[tap]
+                _two_pass(grid, h, hmax, tab_x[s], tab_y[s], tab_x0[s], tab_y0[s], xrows, sep)
             for iy in range(hmax - h, hmax + h + 1):
                 jy = iy - hmax
                 ky = jy * dk_out
@@ -394,27 +345,67 @@ def metacal_spectra(
                 # both land on the Nyquist row (summed, as GalSim wraps)
                 row = jy % nout
                 mrow = (-jy) % nout
+                if not separable and new_weights:
+                    _row_weights(ma, mb, ky, h, dk_out, inv_d, coeffs, ox, rx0[s, iy],
+                                 rfrac, racc, rwx[s, iy])
+                    _row_weights(mc, md, ky, h, dk_out, inv_d, coeffs, oy, ry0[s, iy],
+                                 rfrac, racc, rwy[s, iy])
                 for ix in range(h + 1):
-                    di = d_img[s, iy, ix]
-                    dn = d_n[s, iy, ix]
-                    if di == 0.0 and dn == 0.0:
+                    kx = ix * dk_out
+                    qx = ma * kx + mb * ky
+                    qy = mc * kx + md * ky
+                    ux = ja * qx + jb * qy
+                    uy = jc * qx + jd * qy
+                    if ux * ux + uy * uy > kmax2:
                         continue
                     if separable:
-                        va = complex(sep[s, iy, ix, 0], sep[s, iy, ix, 1])
-                        vc = complex(sep[s, iy, ix, 2], sep[s, iy, ix, 3])
+                        va = complex(sep[iy, ix, 0], sep[iy, ix, 1])
+                        vc = complex(sep[iy, ix, 2], sep[iy, ix, 3])
+                        vb = complex(sep[iy, ix, 4], sep[iy, ix, 5])
+                        ve = complex(sep[iy, ix, 6], sep[iy, ix, 7])
                     else:
-                        va, vc = _gather2t(grid, ry0[s, iy, ix], rx0[s, iy, ix], rwx[s, iy],
-                                           rwy[s, iy], ix, 0)
+                        va, vc, vb, ve = _gather8(grid, ry0[s, iy, ix], rx0[s, iy, ix],
+                                                  rwx[s, iy], rwy[s, iy], ix)
+                    g = kern[i, iy, ix]
                     if ti >= 0:
-                        _put(out, i, ti, row, mrow, ix, nout, nyq_sum,
-                             va * di * ph_img_x[i, s, ix] * ph_img_y[i, s, iy])
-                    if tn >= 0:
-                        _put(out, i, tn, row, mrow, ix, nout, nyq_sum,
-                             vc * dn * ph_n_x[i, s, ix] * ph_n_y[i, s, iy])
+                        den = vb.real * vb.real + vb.imag * vb.imag
+                        if den == 0.0:
+                            bad[i] = True
+                        else:
+                            d = vb.conjugate() * (1.0 / den) * g
+                            _put(out, i, ti, row, mrow, ix, nout, nyq_sum,
+                                 va * d * ph_img_x[i, s, ix] * ph_img_y[i, s, iy])
+                    if tn < 0:
+                        continue
+                    px = ra * qx + rb * qy
+                    py = rc * qx + rd * qy
+                    if not fused[i]:
+                        # rotated PSF off the lattice: B(Q^T q), a second gather
+                        x1 = _weights(px * inv_d, coeffs, wk) + ox
+                        for tap in range(w):
+                            vx[tap] = wk[tap]
+                        y1 = _weights(py * inv_d, coeffs, wk) + oy
+                        for tap in range(w):
+                            vy[tap] = wk[tap]
+                        ve = _gather_psf(grid, y1, x1, vx, vy)
+                    den = ve.real * ve.real + ve.imag * ve.imag
+                    if den == 0.0:
+                        bad[i] = True
+                        continue
+                    z = ve.conjugate() * (1.0 / den) * g
+                    if use_uhat[i]:
+                        num = _uhat(qx, uhat_table, uhat_dk) * _uhat(qy, uhat_table, uhat_dk)
+                        dd = _uhat(px, uhat_table, uhat_dk) * _uhat(py, uhat_table, uhat_dk)
+                        if dd == 0.0:
+                            bad[i] = True
+                            continue
+                        z *= num / dd
+                    _put(out, i, tn, row, mrow, ix, nout, nyq_sum,
+                         vc * z * ph_n_x[i, s, ix] * ph_n_y[i, s, iy])
 
 
 @nb.njit(cache=True)
-def extend_all(img, noise, psf, psf_index, need_psf, has_noise, fused, rot, npad, oy, ox, out):
+def extend_all(img, noise, psf, psf_index, has_noise, fused, rot, npad, oy, ox, out):
     """The interleaved, periodically extended full k planes, all channels in one pass.
 
     ``out[i, e_y, e_x, ch]`` is a transform (an rfft2 half plane) at ``m = (e_x - ox,
@@ -422,9 +413,9 @@ def extend_all(img, noise, psf, psf_index, need_psf, has_noise, fused, rot, npad
     negative-kx half comes from Hermitian symmetry.
 
     Channels: image, noise (zero unless ``has_noise``), PSF, and the PSF re-indexed by
-    the lattice rotation ``rot[i]`` (zero unless ``fused``). One pass writes each
-    extended node's 64 bytes at once instead of four strided passes. Object ``i``'s PSF is
-    ``psf[psf_index[i]]``; its PSF channels are left unwritten unless ``need_psf[i]``.
+    the lattice rotation ``rot[i]`` (zero unless ``fused[i]``). One pass writes each
+    extended node's 32 bytes at once instead of four strided passes. Object ``i``'s PSF
+    is ``psf[psf_index[i]]``.
     """
     n = img.shape[0]
     ey_n = out.shape[1]
@@ -434,12 +425,11 @@ def extend_all(img, noise, psf, psf_index, need_psf, has_noise, fused, rot, npad
     wrap = np.empty(2 * span + 1, np.int64)  # v mod npad without integer division
     for v in range(-span, span + 1):
         wrap[v + span] = v % npad
-    zero = 0j
+    zero = np.complex64(0j)
     for i in range(n):
         a, b = rot[i, 0, 0], rot[i, 0, 1]
         c, d = rot[i, 1, 0], rot[i, 1, 1]
         p = psf_index[i]
-        with_psf = need_psf[i]
         for ey in range(ey_n):
             my = ey - oy
             for ex in range(ex_n):
@@ -449,18 +439,14 @@ def extend_all(img, noise, psf, psf_index, need_psf, has_noise, fused, rot, npad
                 if tx <= nh:
                     out[i, ey, ex, 0] = img[i, ty, tx]
                     out[i, ey, ex, 1] = noise[i, ty, tx] if has_noise else zero
-                    if with_psf:
-                        out[i, ey, ex, 2] = psf[p, ty, tx]
+                    out[i, ey, ex, 2] = psf[p, ty, tx]
                 else:
                     ty = wrap[span - ty]
                     tx = npad - tx
                     out[i, ey, ex, 0] = img[i, ty, tx].conjugate()
                     out[i, ey, ex, 1] = noise[i, ty, tx].conjugate() if has_noise else zero
-                    if with_psf:
-                        out[i, ey, ex, 2] = psf[p, ty, tx].conjugate()
-                if not with_psf:
-                    continue
-                if fused:
+                    out[i, ey, ex, 2] = psf[p, ty, tx].conjugate()
+                if fused[i]:
                     tx = wrap[a * mx + b * my + span]
                     ty = wrap[c * mx + d * my + span]
                     if tx <= nh:
