@@ -400,3 +400,33 @@ def test_gauss_fit_of_a_point_source():
     ok = res["flags"] == 0
     assert ok.any() and np.all(res["T"][ok] < 0.05 * (K[0, 0] + K[1, 1]))
     np.testing.assert_allclose(res["flux"][ok], 100.0, rtol=0.02)
+
+
+@pytest.mark.parametrize("e", [0.0, 0.5, 0.9, 0.99])
+def test_weighted_sums_box_equals_direct_sum(e):
+    """The recurrence sums (box, or ellipse rows for e ~ 1) equal a direct exp sum."""
+    from mcalflow.measure.am_nb import _weighted_sums
+    from mcalflow.measure.model_nb import CHI2_MAX, pixel_metric
+
+    rng = np.random.default_rng(5)
+    image = rng.normal(1.0, 1.0, (41, 37))
+    weight = np.ones_like(image)
+    weight[7, 9] = 0.0  # masked pixels are skipped
+    jac = np.array([[0.03, 0.26], [0.25, -0.02]])
+    T = 2.0 * 0.7**2
+    th = 0.6
+    Muu = 0.5 * T * (1 + e * np.cos(2 * th))
+    Mvv = 0.5 * T * (1 - e * np.cos(2 * th))
+    Muv = 0.5 * T * e * np.sin(2 * th)
+    rc, cc = 20.3, 17.6
+    got = np.array(_weighted_sums(image, weight, jac, rc, cc, Muu, Muv, Mvv))
+    Q00, Q01, Q11, _ = pixel_metric(jac, Muu, Muv, Mvv)
+    r, c = np.mgrid[: image.shape[0], : image.shape[1]]
+    dr, dc = r - rc, c - cc
+    chi2 = Q00 * dr**2 + 2 * Q01 * dr * dc + Q11 * dc**2
+    k = np.where((weight > 0) & (chi2 < 2 * CHI2_MAX), image * np.exp(-0.5 * chi2), 0.0)
+    u = jac[0, 0] * dr + jac[0, 1] * dc
+    v = jac[1, 0] * dr + jac[1, 1] * dc
+    want = np.array([k.sum(), (k * u).sum(), (k * v).sum(), (k * u * u).sum(),
+                     (k * u * v).sum(), (k * v * v).sum()])
+    np.testing.assert_allclose(got, want, rtol=1e-10, atol=1e-12 * abs(want[0]))

@@ -11,10 +11,12 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 from numba import njit
 
 from mcalflow.measure import flags as F
 from mcalflow.measure.model_nb import (
+    CHI2_MAX,
     col_range,
     finalize,
     flux_s2n_one,
@@ -39,14 +41,106 @@ from mcalflow.measure.result import (
 MIN_ONE_MINUS_E2 = 1e-10
 
 
+#: beyond this |cross term| of chi2 in the bounding box (a weight with axis ratio below
+#: ~0.15) the box recurrences could overflow: sum row by row over the ellipse instead
+MAX_BOX_CROSS = 300.0
+
+
 @njit(cache=True, nogil=True)
 def _weighted_sums(image, weight, jac, rc, cc, Muu, Muv, Mvv):
-    """Gaussian-weighted sums ``S, Su, Sv, Suu, Suv, Svv`` about the weight centre."""
+    """Gaussian-weighted sums ``S, Su, Sv, Suu, Suv, Svv`` about the weight centre.
+
+    Pixels outside ``chi2 < CHI2_MAX`` carry < 1e-13 of the weight; the sums run over
+    the ellipse's bounding box (:func:`_box_sums`), or row by row over the ellipse for a
+    very elongated weight.
+    """
     ny, nx = image.shape
     Q00, Q01, Q11, ok = pixel_metric(jac, Muu, Muv, Mvv)
-    S = Su = Sv = Suu = Suv = Svv = 0.0
     if not ok:
-        return S, Su, Sv, Suu, Suv, Svv
+        return 0.0, 0.0, 0.0, 0.0, 0.0, 0.0
+    det = Q00 * Q11 - Q01 * Q01
+    rho = abs(Q01) / math.sqrt(Q00 * Q11)
+    if not (det > 0.0 and CHI2_MAX * rho / (1.0 - rho * rho) < MAX_BOX_CROSS):
+        return _ellipse_sums(image, weight, jac, rc, cc, Q00, Q01, Q11)
+    r_lo, r_hi = row_range(Q00, Q01, Q11, rc, ny)
+    half = math.sqrt(CHI2_MAX * Q00 / det)
+    c_lo = max(math.ceil(cc - half), 0.0)
+    c_hi = min(math.floor(cc + half), nx - 1.0)
+    if r_hi < r_lo or c_hi < c_lo:
+        return 0.0, 0.0, 0.0, 0.0, 0.0, 0.0
+    return _box_sums(image, weight, jac, rc, cc, Q00, Q01, Q11, r_lo, r_hi, int(c_lo),
+                     int(c_hi))
+
+
+@njit(cache=True, nogil=True, fastmath={"contract", "reassoc"})
+def _box_sums(image, weight, jac, rc, cc, Q00, Q01, Q11, r_lo, r_hi, c_lo, c_hi):
+    """Weighted sums over a box, with no exp or sqrt per row or pixel.
+
+    ``exp(-chi2/2) = a(dr) B(dc) T(dr, dc)`` with ``a = exp(-Q00 dr^2 / 2)``,
+    ``B = exp(-Q11 dc^2 / 2)`` and ``T = exp(-Q01 dr dc)``: ``a`` and ``B`` by
+    multiplicative recurrences (their ratios are geometric), ``T`` updated per row by
+    ``exp(-Q01 dc)``; relative drift ~1e-14. The pixel loop is elementwise plus three
+    reductions (``k``, ``k dc``, ``k dc^2``; the moments follow because ``(u, v)`` are
+    linear in ``(dr, dc)``) and vectorises: reassociation only changes rounding.
+    """
+    n = c_hi - c_lo + 1
+    work = np.empty((4, n))  # one allocation per call
+    B = work[0]
+    T = work[1]
+    V = work[2]
+    D = work[3]
+    dc = c_lo - cc
+    dr = r_lo - rc
+    b = math.exp(-0.5 * Q11 * dc * dc)
+    db = math.exp(-0.5 * Q11 * (2.0 * dc + 1.0))
+    hb = math.exp(-Q11)
+    v = math.exp(-Q01 * dc)
+    dv = math.exp(-Q01)
+    t = math.exp(-Q01 * dr * dc)
+    dt = math.exp(-Q01 * dr)
+    for j in range(n):
+        D[j] = dc + j
+        B[j] = b
+        V[j] = v
+        T[j] = t
+        b *= db
+        db *= hb
+        v *= dv
+        t *= dt
+    a = math.exp(-0.5 * Q00 * dr * dr)
+    da = math.exp(-0.5 * Q00 * (2.0 * dr + 1.0))
+    ha = math.exp(-Q00)
+    j00, j01, j10, j11 = jac[0, 0], jac[0, 1], jac[1, 0], jac[1, 1]
+    S = Su = Sv = Suu = Suv = Svv = 0.0
+    for r in range(r_lo, r_hi + 1):
+        dr = r - rc
+        S0 = S1 = S2 = 0.0
+        for j in range(n):
+            c = c_lo + j
+            k = image[r, c] * (a * B[j] * T[j]) if weight[r, c] > 0.0 else 0.0
+            kd = k * D[j]
+            S0 += k
+            S1 += kd
+            S2 += kd * D[j]
+            T[j] *= V[j]
+        a *= da
+        da *= ha
+        au = j00 * dr
+        av = j10 * dr
+        S += S0
+        Su += au * S0 + j01 * S1
+        Sv += av * S0 + j11 * S1
+        Suu += au * au * S0 + 2.0 * au * j01 * S1 + j01 * j01 * S2
+        Suv += au * av * S0 + (au * j11 + j01 * av) * S1 + j01 * j11 * S2
+        Svv += av * av * S0 + 2.0 * av * j11 * S1 + j11 * j11 * S2
+    return S, Su, Sv, Suu, Suv, Svv
+
+
+@njit(cache=True, nogil=True)
+def _ellipse_sums(image, weight, jac, rc, cc, Q00, Q01, Q11):
+    """:func:`_weighted_sums` row by row over the ellipse (any shape; two exps per row)."""
+    ny, nx = image.shape
+    S = Su = Sv = Suu = Suv = Svv = 0.0
     j00, j01, j10, j11 = jac[0, 0], jac[0, 1], jac[1, 0], jac[1, 1]
     h = math.exp(-Q11)
     r_lo, r_hi = row_range(Q00, Q01, Q11, rc, ny)
