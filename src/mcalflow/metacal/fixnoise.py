@@ -59,6 +59,8 @@ def noise_fields(
 def noise_sigma_map(weight: np.ndarray) -> np.ndarray:
     """Per-pixel noise sigma ``1/sqrt(w)``, median weight where ``w <= 0``."""
     good = weight > 0
+    if good.all():  # the usual case: no median to take
+        return 1.0 / np.sqrt(weight)
     if not good.any():
         return np.zeros(weight.shape)
     fill = np.median(weight[good])
