@@ -8,7 +8,7 @@ engine then shares its deconvolution stage); the "varying PSF" row gives every o
 own PSF, the general case. Further tables split the Fourier ``measure_batch`` into its
 steps, to show what dominates.
 
-    python benchmarks/bench_engine.py --n-galsim 200 --n 2000
+    python benchmarks/bench_engine.py --n-galsim 40 --n 500 --rounds 5
 """
 
 from __future__ import annotations
@@ -98,69 +98,106 @@ def fft_floor(n: int, stamp: int, psf_size: int, ntypes: int, dtype=np.float32) 
 
 
 def steps(batch: StampBatch, cfg: MetacalConfig) -> dict[str, float]:
-    """Seconds of each step of measure_batch (same calls as get_metacal/build_table)."""
+    """Seconds of each step of measure_batch (same calls as get_metacal/build_table), best of 3."""
     out = {}
-    t, psf_mom = timed(psf_moments, batch.psf, batch.jacobian, batch.psf_row0, batch.psf_col0)
+    t, psf_mom = timed(psf_moments, batch.psf, batch.jacobian, batch.psf_row0, batch.psf_col0,
+                        repeat=3)
     out["psf moments"] = t
     t, kern = timed(lambda: make_kernels(cfg.kernel, batch.psf, batch.jacobian, batch.psf_row0,
-                                         batch.psf_col0, cfg.step, psf_mom=psf_mom))
+                                         batch.psf_col0, cfg.step, psf_mom=psf_mom), repeat=3)
     out["kernels"] = t
     t, (image, *_rest) = timed(lambda: replace_masked(
-        batch.image, batch.weight, batch.bmask, batch.jacobian, batch.row0, batch.col0))
+        batch.image, batch.weight, batch.bmask, batch.jacobian, batch.row0, batch.col0), repeat=3)
     out["mask fill"] = t
-    t, noise = timed(noise_fields, batch.weight, batch.ids, cfg.seed, batch.noise)
+    t, noise = timed(noise_fields, batch.weight, batch.ids, cfg.seed, batch.noise, repeat=3)
     out["noise field"] = t
     t, _ = timed(lambda: ef.metacal_fourier(image, batch.psf, batch.jacobian, batch.row0,
                                             batch.col0, batch.psf_row0, batch.psf_col0, kern,
-                                            cfg.types, cfg.step, noise), repeat=2)
-    out["engine"] = t  # best of 2, as the measure_batch rows (the first call of a process
-    # pays the page faults of its output stack: ~0.2 ms/object on a VM)
+                                            cfg.types, cfg.step, noise), repeat=3)
+    out["engine"] = t  # best of 3 (the first call of a process pays the page faults of its
+    # output stack: ~0.2 ms/object on a VM)
+    kernel_time = _kernel_share(image, batch, kern, cfg, noise)
     mcal = get_metacal(batch, cfg)
-    t, _ = timed(measure_types, batch, mcal, cfg)
+    t, _ = timed(measure_types, batch, mcal, cfg, repeat=3)
     out["am (5 types)"] = t
-    t_all, _ = timed(build_table, batch, mcal, cfg)
+    t_all, _ = timed(build_table, batch, mcal, cfg, repeat=3)
     out["table (+am)"] = t_all - out["am (5 types)"]
-    return out
+    return out, kernel_time
+
+
+def _kernel_share(image, batch, kern, cfg, noise) -> float:
+    """Seconds spent in the numba k-space kernel (gathers + per-point arithmetic) alone."""
+    spent = []
+    orig = ef.metacal_spectra
+
+    def clocked(*a):
+        t0 = time.process_time()
+        orig(*a)
+        spent[-1] += time.process_time() - t0
+
+    ef.metacal_spectra = clocked
+    try:
+        for _ in range(3):
+            spent.append(0.0)
+            ef.metacal_fourier(image, batch.psf, batch.jacobian, batch.row0, batch.col0,
+                               batch.psf_row0, batch.psf_col0, kern, cfg.types, cfg.step, noise)
+    finally:
+        ef.metacal_spectra = orig
+    return min(spent)
 
 
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
-    ap.add_argument("--n", type=int, default=2000, help="objects for the Fourier engine")
-    ap.add_argument("--n-galsim", type=int, default=200, help="objects for the GalSim engine")
+    ap.add_argument("--n", type=int, default=500, help="objects per round, Fourier engine")
+    ap.add_argument("--n-galsim", type=int, default=40, help="objects per round, GalSim engine")
+    ap.add_argument("--rounds", type=int, default=5, help="interleaved rounds (best kept)")
     ap.add_argument("--kernel", default="fitgauss")
     args = ap.parse_args(argv)
 
     n = max(args.n, args.n_galsim)
     batch = make_batch(n)
+    vbatch = make_batch(args.n, vary_psf=True)
     cfg_f = MetacalConfig(kernel=args.kernel, engine="fourier")
     cfg_g = MetacalConfig(kernel=args.kernel, engine="galsim")
     measure_batch(batch.subset(slice(0, 4)), cfg_f)  # numba compile / cache load
     measure_batch(batch.subset(slice(0, 2)), cfg_g)
 
-    t_g, _ = timed(measure_batch, batch.subset(slice(0, args.n_galsim)), cfg_g)
-    t_f, _ = timed(measure_batch, batch.subset(slice(0, args.n)), cfg_f, repeat=2)
-    vbatch = make_batch(args.n, vary_psf=True)
-    t_v, _ = timed(measure_batch, vbatch, cfg_f, repeat=2)
-    t_floor = fft_floor(args.n, 48, 25, len(cfg_f.types))
-    per = {"galsim measure_batch": t_g / args.n_galsim,
-           "fourier measure_batch": t_f / args.n,
-           "  same, varying PSF": t_v / args.n,
-           "FFT floor": t_floor / args.n}
-    print(f"# kernel={args.kernel}, 48x48 stamps, 5 types + fixnoise + am, 1 core")
-    print(f"{'':24s} {'ms/object':>10s} {'objects/s':>10s} {'vs galsim':>10s}")
+    # this box is shared: engines alternate within each round and the best round of each
+    # is kept; the per-round ratios show how much the machine moved meanwhile
+    cases = {"galsim measure_batch": (batch.subset(slice(0, args.n_galsim)), cfg_g),
+             "fourier measure_batch": (batch.subset(slice(0, args.n)), cfg_f),
+             "  same, varying PSF": (vbatch, cfg_f)}
+    per_round = {name: [] for name in cases}
+    for _ in range(args.rounds):
+        for name, (b, cfg) in cases.items():
+            per_round[name].append(timed(measure_batch, b, cfg)[0] / len(b))
+    per = {name: min(times) for name, times in per_round.items()}
+    per["FFT floor"] = fft_floor(args.n, 48, 25, len(cfg_f.types)) / args.n
+    print(f"# kernel={args.kernel}, 48x48 stamps, 5 types + fixnoise + am, 1 core, "
+          f"best of {args.rounds} interleaved rounds")
+    print(f"{'':24s} {'ms/object':>10s} {'objects/s':>10s} {'vs galsim':>10s} "
+          f"{'per-round ratio':>17s}")
     ref = per["galsim measure_batch"]
+    g_rounds = np.array(per_round["galsim measure_batch"])
     for name, sec in per.items():
-        print(f"{name:24s} {1e3 * sec:10.3f} {1 / sec:10.1f} {ref / sec:9.1f}x")
-    print(f"fourier / FFT floor: {per['fourier measure_batch'] / per['FFT floor']:.1f}x")
+        spread = ""
+        if name in per_round and name != "galsim measure_batch":
+            r = g_rounds / np.array(per_round[name])
+            spread = f"{r.min():7.1f}-{r.max():.1f}x"
+        print(f"{name:24s} {1e3 * sec:10.3f} {1 / sec:10.1f} {ref / sec:9.1f}x {spread:>17s}")
+    print(f"fourier / FFT floor: {per['fourier measure_batch'] / per['FFT floor']:.1f}x "
+          f"(varying PSF {per['  same, varying PSF'] / per['FFT floor']:.1f}x)")
 
-    sub = batch.subset(slice(0, args.n))
-    for label, b in (("constant PSF", sub), ("varying PSF", vbatch)):
-        parts = steps(b, cfg_f)
+    for label, b in (("constant PSF", cases["fourier measure_batch"][0]), ("varying PSF", vbatch)):
+        parts, kernel_time = steps(b, cfg_f)
         total = sum(parts.values())
-        print(f"\n# fourier measure_batch by step ({args.n} objects, {label})")
+        print(f"\n# fourier measure_batch by step ({len(b)} objects, {label})")
         print(f"{'step':24s} {'ms/object':>10s} {'share':>7s}")
         for name, sec in parts.items():
-            print(f"{name:24s} {1e3 * sec / args.n:10.3f} {100 * sec / total:6.1f}%")
+            print(f"{name:24s} {1e3 * sec / len(b):10.3f} {100 * sec / total:6.1f}%")
+            if name == "engine":
+                print(f"{'  of which k-space kernel':24s} {1e3 * kernel_time / len(b):10.3f} "
+                      f"{100 * kernel_time / total:6.1f}%")
     sys.stdout.flush()
 
 

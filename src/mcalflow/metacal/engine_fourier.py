@@ -67,7 +67,7 @@ import numpy as np
 import scipy.fft as sfft
 
 from mcalflow.config import TYPE_SHEARS
-from mcalflow.metacal.engine_fourier_nb import KERNEL_WIDTH, extend_all, metacal_spectra
+from mcalflow.metacal.engine_fourier_nb import KERNEL_WIDTH, metacal_spectra
 from mcalflow.metacal.fixnoise import NOISE_PSF_ROTATION_DEG
 from mcalflow.metacal.kernels import Kernels
 
@@ -388,11 +388,8 @@ def _chunk(image, psf, jacobian, row0, col0, psf_row0, psf_col0, kernels, types,
     if noise is None or fused.all():
         neg = np.abs(set_mt[:, :, 0, 1]).max() * kreach
         ox = int(np.ceil(neg / dgrid)) + w // 2 + 2
-    # 4 interleaved channels (unused ones zero): image, noise, PSF, rotated PSF
-    ext = np.empty((n, 2 * oy + 1, ox + oy + 1, 4), dtype=np.complex64)
     rot_int = np.where(fused[:, None, None], np.round(rot_t), 0).astype(np.int64)
-    extend_all(img_half, img_half if noise_half is None else noise_half, psf_half, psf_index,
-               noise is not None, fused, rot_int, npad, oy, ox, ext)
+
     # interpolation weights depend on the Jacobian and drawn range only: reused from the
     # previous object when those are bitwise equal
     same_geometry = np.zeros(n, dtype=bool)
@@ -418,7 +415,9 @@ def _chunk(image, psf, jacobian, row0, col0, psf_row0, psf_col0, kernels, types,
 
     spec = np.zeros((n, len(types), nout, nout // 2 + 1), dtype=np.complex64)
     bad = np.zeros(n, dtype=bool)
-    metacal_spectra(ext.view(np.float32), noise is not None, fused, oy, ox, dgrid, coeffs,
+    metacal_spectra(img_half, img_half if noise_half is None else noise_half, psf_half,
+                    psf_index, rot_int, npad, 2 * oy + 1, ox + oy + 1,
+                    noise is not None, fused, oy, ox, dgrid, coeffs,
                     set_mt, img_out, noise_out, rot_t, ph_img_x, ph_img_y, ph_n_x, ph_n_y,
                     kern, jinv_t,
                     maxk_psf**2, table, 1e-4, ~conformal, nout, half, NYQUIST_SUM,

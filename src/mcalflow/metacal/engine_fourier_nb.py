@@ -220,7 +220,7 @@ _FAST = {"contract"}
 
 @nb.njit(cache=True, fastmath=_FAST, error_model="numpy")
 def metacal_spectra(
-    ext, has_noise, fused, oy, ox, dgrid, coeffs,
+    img, noise, psf, psf_index, rot, npad, ey_n, ex_n, has_noise, fused, oy, ox, dgrid, coeffs,
     set_mt, set_img_out, set_noise_out, rot_t, ph_img_x, ph_img_y, ph_n_x, ph_n_y,
     kern, jinv_t, maxk2, uhat_table, uhat_dk, use_uhat, nout, half, nyq_sum,
     same_geometry, out, bad,
@@ -236,12 +236,19 @@ def metacal_spectra(
 
     Parameters
     ----------
-    ext : float32 (N, Ey, Ex, 8)
-        Float view of the extended k grids, 4 interleaved complex channels: deapodised
-        image, noise, PSF and, when the object's ``Q`` is a lattice rotation, the PSF rotated
-        onto itself (``B[Q^T m]``, sharing the taps and weights of the others;
-        otherwise ``B(Q^T q)`` is a second gather of the PSF channel). Channels
-        without data are zero.
+    img, noise, psf : complex64 (N or P, Np, Np // 2 + 1)
+        Deapodised rfft2 half planes of the images, noise fields and distinct PSFs;
+        object ``i``'s PSF is ``psf[psf_index[i]]``. Each object's four channels are
+        interleaved and periodically extended by :func:`_extend` into one reused
+        ``(ey_n, ex_n, 8)`` float32 grid just before its gathers (it stays in cache):
+        image, noise, PSF and, when the object's ``Q`` is a lattice rotation (``rot``,
+        integer), the PSF rotated onto itself (``B[Q^T m]``, sharing the taps and weights
+        of the others; otherwise ``B(Q^T q)`` is a second gather of the PSF channel).
+        Channels without data are zero.
+    npad : int
+        Size of the padded transforms.
+    ey_n, ex_n : int
+        Extended grid shape: ``2 oy + 1`` rows, ``ox + oy + 1`` columns.
     has_noise : bool
         Whether channel 1 (noise) holds data.
     fused : bool (N,)
@@ -302,7 +309,12 @@ def metacal_spectra(
     tab_y = np.empty((nsets, 2 * hmax + 1, w), np.float32)
     tab_x0 = np.empty((nsets, hmax + 1), np.int64)
     tab_y0 = np.empty((nsets, 2 * hmax + 1), np.int64)
-    xrows = np.empty((ext.shape[1], hmax + 1, 8), np.float32)
+    grid = np.empty((ey_n, ex_n, 8), np.float32)
+    span = 2 * (oy + ox) + 2
+    wrap = np.empty(2 * span + 1, np.int64)  # v mod npad without integer division
+    for v in range(-span, span + 1):
+        wrap[v + span] = v % npad
+    xrows = np.empty((ey_n, hmax + 1, 8), np.float32)
     sep = np.empty((2 * hmax + 1, hmax + 1, 8), np.float32)
     # other sets: weights per point, in row tables
     rx0 = np.empty((nsets, 2 * hmax + 1, hmax + 1), np.int64)
@@ -311,8 +323,9 @@ def metacal_spectra(
     racc = np.empty(hmax + 1)
     rwx = np.empty((nsets, 2 * hmax + 1, w, hmax + 1), np.float32)
     rwy = np.empty((nsets, 2 * hmax + 1, w, hmax + 1), np.float32)
-    for i in range(ext.shape[0]):
-        grid = ext[i]
+    for i in range(half.shape[0]):
+        _extend(img[i], noise[i] if has_noise else img[i], psf[psf_index[i]], has_noise,
+                fused[i], rot[i], npad, oy, ox, wrap, span, grid)
         h = half[i]
         kmax2 = maxk2[i]
         ja, jb, jc, jd = jinv_t[i, 0, 0], jinv_t[i, 0, 1], jinv_t[i, 1, 0], jinv_t[i, 1, 1]
@@ -404,54 +417,54 @@ def metacal_spectra(
                          vc * z * ph_n_x[i, s, ix] * ph_n_y[i, s, iy])
 
 
-@nb.njit(cache=True)
-def extend_all(img, noise, psf, psf_index, has_noise, fused, rot, npad, oy, ox, out):
-    """The interleaved, periodically extended full k planes, all channels in one pass.
+@nb.njit(cache=True, inline="always")
+def _extend(img, noise, psf, has_noise, fused, rot, npad, oy, ox, wrap, span, out):
+    """One object's interleaved, periodically extended full k planes (float32 view).
 
-    ``out[i, e_y, e_x, ch]`` is a transform (an rfft2 half plane) at ``m = (e_x - ox,
-    e_y - oy)`` (the PSF of channel 3 at ``rot[i] m``, an integer lattice rotation); the
-    negative-kx half comes from Hermitian symmetry.
-
-    Channels: image, noise (zero unless ``has_noise``), PSF, and the PSF re-indexed by
-    the lattice rotation ``rot[i]`` (zero unless ``fused[i]``). One pass writes each
-    extended node's 32 bytes at once instead of four strided passes. Object ``i``'s PSF
-    is ``psf[psf_index[i]]``.
+    ``out[e_y, e_x, 2 ch:2 ch + 2]`` is channel ``ch`` (re, im) at ``m = (e_x - ox,
+    e_y - oy)``: image, noise (zero unless ``has_noise``), PSF, and the PSF at ``rot m``
+    (an integer lattice rotation; zero unless ``fused``). The inputs are rfft2 half
+    planes; the negative-kx half comes from Hermitian symmetry. ``wrap[v + span]`` is
+    ``v mod npad``.
     """
-    n = img.shape[0]
-    ey_n = out.shape[1]
-    ex_n = out.shape[2]
     nh = npad // 2
-    span = 2 * (oy + ox) + 2
-    wrap = np.empty(2 * span + 1, np.int64)  # v mod npad without integer division
-    for v in range(-span, span + 1):
-        wrap[v + span] = v % npad
-    zero = np.complex64(0j)
-    for i in range(n):
-        a, b = rot[i, 0, 0], rot[i, 0, 1]
-        c, d = rot[i, 1, 0], rot[i, 1, 1]
-        p = psf_index[i]
-        for ey in range(ey_n):
-            my = ey - oy
-            for ex in range(ex_n):
-                mx = ex - ox
-                tx = wrap[mx + span]
-                ty = wrap[my + span]
+    a, b = rot[0, 0], rot[0, 1]
+    c, d = rot[1, 0], rot[1, 1]
+    for ey in range(out.shape[0]):
+        my = ey - oy
+        for ex in range(out.shape[1]):
+            mx = ex - ox
+            tx = wrap[mx + span]
+            ty = wrap[my + span]
+            if tx <= nh:
+                zi = img[ty, tx]
+                zn = noise[ty, tx]
+                zp = psf[ty, tx]
+            else:
+                ty = wrap[span - ty]
+                tx = npad - tx
+                zi = img[ty, tx].conjugate()
+                zn = noise[ty, tx].conjugate()
+                zp = psf[ty, tx].conjugate()
+            out[ey, ex, 0] = zi.real
+            out[ey, ex, 1] = zi.imag
+            if has_noise:
+                out[ey, ex, 2] = zn.real
+                out[ey, ex, 3] = zn.imag
+            else:
+                out[ey, ex, 2] = 0.0
+                out[ey, ex, 3] = 0.0
+            out[ey, ex, 4] = zp.real
+            out[ey, ex, 5] = zp.imag
+            if fused:
+                tx = wrap[a * mx + b * my + span]
+                ty = wrap[c * mx + d * my + span]
                 if tx <= nh:
-                    out[i, ey, ex, 0] = img[i, ty, tx]
-                    out[i, ey, ex, 1] = noise[i, ty, tx] if has_noise else zero
-                    out[i, ey, ex, 2] = psf[p, ty, tx]
+                    zr = psf[ty, tx]
                 else:
-                    ty = wrap[span - ty]
-                    tx = npad - tx
-                    out[i, ey, ex, 0] = img[i, ty, tx].conjugate()
-                    out[i, ey, ex, 1] = noise[i, ty, tx].conjugate() if has_noise else zero
-                    out[i, ey, ex, 2] = psf[p, ty, tx].conjugate()
-                if fused[i]:
-                    tx = wrap[a * mx + b * my + span]
-                    ty = wrap[c * mx + d * my + span]
-                    if tx <= nh:
-                        out[i, ey, ex, 3] = psf[p, ty, tx]
-                    else:
-                        out[i, ey, ex, 3] = psf[p, wrap[span - ty], npad - tx].conjugate()
-                else:
-                    out[i, ey, ex, 3] = zero
+                    zr = psf[wrap[span - ty], npad - tx].conjugate()
+                out[ey, ex, 6] = zr.real
+                out[ey, ex, 7] = zr.imag
+            else:
+                out[ey, ex, 6] = 0.0
+                out[ey, ex, 7] = 0.0
