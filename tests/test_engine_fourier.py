@@ -129,6 +129,26 @@ def test_symmetrize_tolerance_is_galsims_own_sensitivity(monkeypatch):
     assert own > 0.3 * ours, (own, ours)
 
 
+@pytest.mark.parametrize("geometry", ["diagonal48", "rotated-wcs48"])
+def test_asymmetric_psf_matches_galsim(geometry):
+    """A PSF without point symmetry has a complex transform: phases and conjugations
+    of the PSF paths (deconvolution, the fixnoise PSF rotated by 90 degrees) show."""
+    jac, stamp = GEOMETRIES[geometry]
+    batch = noisy_batch(jac, stamp, n=4, seed=21)
+    wcs = galsim_wcs(jac)
+    lopsided = galsim.Add(PSF.withFlux(0.7),
+                          galsim.Gaussian(sigma=0.25, flux=0.3).shift(0.35, 0.15))
+    psf = lopsided.drawImage(nx=25, ny=25, wcs=wcs).array
+    batch = StampBatch.from_arrays(batch.image, batch.weight, psf / psf.sum(),
+                                   jacobian=jac, row0=batch.row0, col0=batch.col0,
+                                   noise=batch.noise)
+    images = {e: get_metacal(batch, MetacalConfig(engine=e)).images
+              for e in ("galsim", "fourier")}
+    rms = np.sqrt(np.mean((images["fourier"] - images["galsim"]) ** 2, axis=(2, 3))) / SIGMA
+    tol = IMAGE_TOL["fitgauss"] if geometry.startswith("diagonal") else ROTATED_TOL
+    assert rms.max() < tol, f"max RMS diff / sigma = {rms.max():.2e}"
+
+
 def test_flags_equal_on_bad_objects():
     batch = noisy_batch(n=6)
     image = batch.image.copy()

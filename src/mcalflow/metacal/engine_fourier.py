@@ -415,13 +415,13 @@ def _chunk(image, psf, jacobian, row0, col0, psf_row0, psf_col0, kernels, types,
 
     spec = np.zeros((n, len(types), nout, nout // 2 + 1), dtype=np.complex64)
     bad = np.zeros(n, dtype=bool)
+    img_set = np.full(len(types), -1, np.int64)  # the set making each type's image path
+    img_set[img_out[img_out >= 0]] = np.flatnonzero(img_out >= 0)
     metacal_spectra(img_half, img_half if noise_half is None else noise_half, psf_half,
-                    psf_index, rot_int, npad, 2 * oy + 1, ox + oy + 1,
-                    noise is not None, fused, oy, ox, dgrid, coeffs,
-                    set_mt, img_out, noise_out, rot_t, ph_img_x, ph_img_y, ph_n_x, ph_n_y,
-                    kern, jinv_t,
-                    maxk_psf**2, table, 1e-4, ~conformal, nout, half, NYQUIST_SUM,
-                    same_geometry, spec, bad)
+                    psf_index, npad, 2 * oy + 1, ox + oy + 1, noise is not None, fused,
+                    rot_int, img_set, oy, ox, dgrid, coeffs, set_mt, img_out, noise_out, rot_t,
+                    ph_img_x, ph_img_y, ph_n_x, ph_n_y, kern, jinv_t, maxk_psf**2, table, 1e-4,
+                    ~conformal, nout, half, NYQUIST_SUM, same_geometry, spec, bad)
     # inverse: ky pass on the half plane, keep the stamp's rows, then the real kx pass
     cols = sfft.ifft(spec, axis=2, workers=1)[:, :, :ny]
     real = sfft.irfft(cols, n=nout, axis=3, workers=1)[..., :nx]

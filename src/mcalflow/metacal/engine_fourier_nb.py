@@ -5,11 +5,11 @@ builds the grids and explains the method. Grids are stored "extended": the full
 (Hermitian-completed) k plane of each padded transform, repeated periodically over a
 margin, so a gather is a plain ``w x w`` window with no wrapping or branches.
 
-Gathers are single precision, like the transforms they read: the four interleaved
-complex channels of a node (image, noise, PSF, rotated PSF) are 8 floats, one SIMD
-register, so one gather serves both paths of a type; sums of 36 positive weights add
-~1e-7 relative rounding, the same as the float32 FFTs. Weights are computed in double
-and stored in single; the per-point arithmetic (deconvolution, kernel, phases) is double.
+Gathers are single precision, like the transforms they read: the three interleaved
+complex channels of a node (image, noise, PSF) are 6 contiguous floats, so one gather
+serves both paths of a set; sums of 36 positive weights add ~1e-7 relative rounding, the
+same as the float32 FFTs. Weights are computed in double and stored in single; the
+per-point arithmetic (deconvolution, kernel, phases) is double.
 """
 
 from __future__ import annotations
@@ -58,30 +58,30 @@ def _uhat(k, table, dk):
 
 
 @nb.njit(cache=True, inline="always")
-def _put(out, i, t, row, mrow, ix, nout, nyq_sum, z):
-    """Add one drawn k value to the rfft2 half plane, wrapping beyond Nyquist."""
+def _put_row(out, row, mrow, ix, nout, nyq_sum, z):
+    """Add one drawn k value to an rfft2 half plane ``out``, wrapping beyond Nyquist."""
     nyq = nout // 2
     if ix < nyq:
-        out[i, t, row, ix] += z
+        out[row, ix] += z
     elif ix == nyq:
-        out[i, t, row, ix] += z
+        out[row, ix] += z
         if nyq_sum:
-            out[i, t, mrow, ix] += z.conjugate()
+            out[mrow, ix] += z.conjugate()
     else:
-        out[i, t, mrow, nout - ix] += z.conjugate()
+        out[mrow, nout - ix] += z.conjugate()
 
 
 @nb.njit(cache=True, inline="always")
-def _gather8(g, y0, x0, wxt, wyt, ix):
-    """``sum_{r,c} wy[r] wx[c] g[y0 + r, x0 + c, 0:8]``, the 4 channels of a node at once.
+def _gather6(g, y0, x0, wxt, wyt, ix, out):
+    """``out[:] = sum_{r,c} wy[r] wx[c] g[y0 + r, x0 + c, 0:6]``: a node's 3 channels.
 
-    ``g`` is the float32 view of one grid (re, im of each channel adjacent) and the
-    weights of point ``ix`` are ``wxt[tap, ix]``, ``wyt[tap, ix]`` (row tables).
+    ``g`` is one float32 grid (re, im of each channel adjacent) and the weights of
+    point ``ix`` are ``wxt[tap, ix]``, ``wyt[tap, ix]`` (row tables).
     """
     w = KERNEL_WIDTH
-    a0 = a1 = a2 = a3 = a4 = a5 = a6 = a7 = np.float32(0.0)
+    a0 = a1 = a2 = a3 = a4 = a5 = np.float32(0.0)
     for r in range(w):
-        s0 = s1 = s2 = s3 = s4 = s5 = s6 = s7 = np.float32(0.0)
+        s0 = s1 = s2 = s3 = s4 = s5 = np.float32(0.0)
         yy = y0 + r
         for c in range(w):
             wc = wxt[c, ix]
@@ -92,8 +92,6 @@ def _gather8(g, y0, x0, wxt, wyt, ix):
             s3 += wc * g[yy, xx, 3]
             s4 += wc * g[yy, xx, 4]
             s5 += wc * g[yy, xx, 5]
-            s6 += wc * g[yy, xx, 6]
-            s7 += wc * g[yy, xx, 7]
         wr = wyt[r, ix]
         a0 += wr * s0
         a1 += wr * s1
@@ -101,9 +99,12 @@ def _gather8(g, y0, x0, wxt, wyt, ix):
         a3 += wr * s3
         a4 += wr * s4
         a5 += wr * s5
-        a6 += wr * s6
-        a7 += wr * s7
-    return (complex(a0, a1), complex(a2, a3), complex(a4, a5), complex(a6, a7))
+    out[0] = a0
+    out[1] = a1
+    out[2] = a2
+    out[3] = a3
+    out[4] = a4
+    out[5] = a5
 
 
 @nb.njit(cache=True, inline="always")
@@ -151,12 +152,12 @@ def _row_weights(m0, m1, ky, h, dk_out, inv_d, coeffs, off, i0, frac, acc, wt):
 
 
 @nb.njit(cache=True, inline="always")
-def _two_pass(grid, h, hmax, tab_x, tab_y, tab_x0, tab_y0, xrows, sep):
-    """All 4 channels of an axis-aligned set on the drawn half plane, in two passes.
+def _two_pass(grid, h, hmax, tab_x, tab_y, tab_x0, tab_y0, xrows, vals):
+    """All 3 channels of an axis-aligned set on the drawn half plane, in two passes.
 
     The ``w x w`` gather factorises: interpolate in kx on every grid row the set
-    reaches, then in ky (a long contiguous sum): ~3x fewer operations than per-point
-    gathers. ``sep[iy, ix, :]`` receives the 8 floats of point ``(ix, iy)``.
+    reaches, then in ky: ~3x fewer operations than per-point gathers (same sums
+    otherwise). ``vals[iy, ix, :]`` receives the 6 floats of point ``(ix, iy)``.
     """
     w = KERNEL_WIDTH
     ylo = tab_y0[hmax - h]
@@ -167,7 +168,7 @@ def _two_pass(grid, h, hmax, tab_x, tab_y, tab_x0, tab_y0, xrows, sep):
     for yy in range(ylo, yhi + w):
         for ix in range(h + 1):
             x0 = tab_x0[ix]
-            s0 = s1 = s2 = s3 = s4 = s5 = s6 = s7 = np.float32(0.0)
+            s0 = s1 = s2 = s3 = s4 = s5 = np.float32(0.0)
             for c in range(w):
                 wc = tab_x[ix, c]
                 s0 += wc * grid[yy, x0 + c, 0]
@@ -176,20 +177,16 @@ def _two_pass(grid, h, hmax, tab_x, tab_y, tab_x0, tab_y0, xrows, sep):
                 s3 += wc * grid[yy, x0 + c, 3]
                 s4 += wc * grid[yy, x0 + c, 4]
                 s5 += wc * grid[yy, x0 + c, 5]
-                s6 += wc * grid[yy, x0 + c, 6]
-                s7 += wc * grid[yy, x0 + c, 7]
             xrows[yy, ix, 0] = s0
             xrows[yy, ix, 1] = s1
             xrows[yy, ix, 2] = s2
             xrows[yy, ix, 3] = s3
             xrows[yy, ix, 4] = s4
             xrows[yy, ix, 5] = s5
-            xrows[yy, ix, 6] = s6
-            xrows[yy, ix, 7] = s7
     for iy in range(hmax - h, hmax + h + 1):
         y0 = tab_y0[iy]
         for ix in range(h + 1):
-            s0 = s1 = s2 = s3 = s4 = s5 = s6 = s7 = np.float32(0.0)
+            s0 = s1 = s2 = s3 = s4 = s5 = np.float32(0.0)
             for r in range(w):
                 wr = tab_y[iy, r]
                 yr = y0 + r
@@ -199,16 +196,12 @@ def _two_pass(grid, h, hmax, tab_x, tab_y, tab_x0, tab_y0, xrows, sep):
                 s3 += wr * xrows[yr, ix, 3]
                 s4 += wr * xrows[yr, ix, 4]
                 s5 += wr * xrows[yr, ix, 5]
-                s6 += wr * xrows[yr, ix, 6]
-                s7 += wr * xrows[yr, ix, 7]
-            sep[iy, ix, 0] = s0
-            sep[iy, ix, 1] = s1
-            sep[iy, ix, 2] = s2
-            sep[iy, ix, 3] = s3
-            sep[iy, ix, 4] = s4
-            sep[iy, ix, 5] = s5
-            sep[iy, ix, 6] = s6
-            sep[iy, ix, 7] = s7
+            vals[iy, ix, 0] = s0
+            vals[iy, ix, 1] = s1
+            vals[iy, ix, 2] = s2
+            vals[iy, ix, 3] = s3
+            vals[iy, ix, 4] = s4
+            vals[iy, ix, 5] = s5
 
 
 # contraction (FMA) only: no reassociation, so every sum is evaluated in source order and
@@ -220,40 +213,44 @@ _FAST = {"contract"}
 
 @nb.njit(cache=True, fastmath=_FAST, error_model="numpy")
 def metacal_spectra(
-    img, noise, psf, psf_index, rot, npad, ey_n, ex_n, has_noise, fused, oy, ox, dgrid, coeffs,
-    set_mt, set_img_out, set_noise_out, rot_t, ph_img_x, ph_img_y, ph_n_x, ph_n_y,
-    kern, jinv_t, maxk2, uhat_table, uhat_dk, use_uhat, nout, half, nyq_sum,
-    same_geometry, out, bad,
+    img, noise, psf, psf_index, npad, ey_n, ex_n, has_noise, fused, rot_index, img_set,
+    oy, ox, dgrid, coeffs, set_mt, set_img_out, set_noise_out, rot_t,
+    ph_img_x, ph_img_y, ph_n_x, ph_n_y, kern, jinv_t, maxk2, uhat_table, uhat_dk, use_uhat,
+    nout, half, nyq_sum, same_geometry, out, bad,
 ):
     """Metacal spectra of every object and type on the output half plane.
 
-    At every point ``q = M^T k`` of every set one gather reads all four channels; the
-    image path of the set's type adds ``A conj(B) / |B|^2 K`` and its noise path
-    ``C conj(E) / |E|^2 K`` (E: rotated PSF), both times the centring phases, zero
-    beyond the PSF's maxk. Interpolation weights depend only on the Jacobian and the
-    drawn range: they are reused from the previous object when ``same_geometry[i]``
-    (same values either way, so an object's output does not depend on its batch).
+    Per object, first every set's points ``q = M^T k`` are gathered (image ``A``, noise
+    ``C``, PSF ``B``; one gather reads all three), then each type's image path adds
+    ``A conj(B) / |B|^2 K`` at its set and its noise path ``C conj(E) / |E|^2 K`` at the
+    set of the opposite shear, E being the PSF rotated for fixnoise; both times the
+    centring phases, zero beyond the PSF's maxk. When the rotation ``Q`` is a lattice
+    rotation (``fused``), ``Q M(-g) = M(g) Q`` for a 90-degree ``Q``, so
+    ``E(M(-g)^T k) = B(M(g)^T Q^T k)``: the PSF already gathered for the image path of
+    the same type, read at the rotated output point ``Q^T k`` (on the grid; Hermitian
+    symmetry for kx < 0). Otherwise ``E`` is a second gather at ``Q^T q`` with the
+    interpolant ratio. Interpolation weights depend only on the Jacobian and the drawn
+    range: they are reused from the previous object when ``same_geometry[i]`` (same
+    values either way, so an object's output does not depend on its batch).
 
     Parameters
     ----------
     img, noise, psf : complex64 (N or P, Np, Np // 2 + 1)
         Deapodised rfft2 half planes of the images, noise fields and distinct PSFs;
-        object ``i``'s PSF is ``psf[psf_index[i]]``. Each object's four channels are
+        object ``i``'s PSF is ``psf[psf_index[i]]``. Each object's channels are
         interleaved and periodically extended by :func:`_extend` into one reused
-        ``(ey_n, ex_n, 8)`` float32 grid just before its gathers (it stays in cache):
-        image, noise, PSF and, when the object's ``Q`` is a lattice rotation (``rot``,
-        integer), the PSF rotated onto itself (``B[Q^T m]``, sharing the taps and weights
-        of the others; otherwise ``B(Q^T q)`` is a second gather of the PSF channel).
-        Channels without data are zero.
+        ``(ey_n, ex_n, 6)`` float32 grid just before its gathers (it stays in cache).
     npad : int
         Size of the padded transforms.
     ey_n, ex_n : int
         Extended grid shape: ``2 oy + 1`` rows, ``ox + oy + 1`` columns.
     has_noise : bool
-        Whether channel 1 (noise) holds data.
+        Whether there is a noise field (else there is no noise path).
     fused : bool (N,)
-        Whether channel 3 (rotated PSF) holds data (the object's ``Q`` is a lattice
-        rotation).
+        Whether object i's ``Q`` is a lattice rotation, ``rot_index[i]`` (integer, output
+        grid steps: the output point ``Q^T k``).
+    img_set : int (ntypes,)
+        The set whose image path makes each type.
     oy, ox : int
         Extended indices of k = 0.
     dgrid : float
@@ -265,7 +262,7 @@ def metacal_spectra(
     set_img_out, set_noise_out : int (S,)
         Output type of the image path / noise path evaluated on each set (-1: none).
     rot_t : float (N, 2, 2)
-        Pixel-frame ``Q^T`` of the rotated PSF of the noise path: ``B_rot(q) = B(Q^T q)``.
+        Pixel-frame ``Q^T`` of the rotated PSF of the noise path: ``E(q) = B(Q^T q)``.
     ph_img_x, ph_img_y, ph_n_x, ph_n_y : complex (N, S, nx_k) / (N, S, ny_k)
         Separable phases (centring of image, PSF and output) of the two paths.
     kern : complex (N, 2 H + 1, H + 1)
@@ -303,19 +300,20 @@ def metacal_spectra(
     wk = np.empty(w)
     dk_out = 2.0 * np.pi / nout
     inv_d = 1.0 / dgrid
+    grid = np.empty((ey_n, ex_n, 6), np.float32)
+    span = 2 * (oy + ox) + 2
+    wrap = np.empty(2 * span + 1, np.int64)  # v mod npad without integer division
+    for v in range(-span, span + 1):
+        wrap[v + span] = v % npad
+    # gathered values of every set on the drawn half plane (6 floats per point)
+    vals = np.zeros((nsets, 2 * hmax + 1, hmax + 1, 6), np.float32)
     # axis-aligned sets (q_x from kx only, q_y from ky only): weights tabulated per
     # column and row, interpolated in two passes
     tab_x = np.empty((nsets, hmax + 1, w), np.float32)
     tab_y = np.empty((nsets, 2 * hmax + 1, w), np.float32)
     tab_x0 = np.empty((nsets, hmax + 1), np.int64)
     tab_y0 = np.empty((nsets, 2 * hmax + 1), np.int64)
-    grid = np.empty((ey_n, ex_n, 8), np.float32)
-    span = 2 * (oy + ox) + 2
-    wrap = np.empty(2 * span + 1, np.int64)  # v mod npad without integer division
-    for v in range(-span, span + 1):
-        wrap[v + span] = v % npad
-    xrows = np.empty((ey_n, hmax + 1, 8), np.float32)
-    sep = np.empty((2 * hmax + 1, hmax + 1, 8), np.float32)
+    xrows = np.empty((ey_n, hmax + 1, 6), np.float32)
     # other sets: weights per point, in row tables
     rx0 = np.empty((nsets, 2 * hmax + 1, hmax + 1), np.int64)
     ry0 = np.empty((nsets, 2 * hmax + 1, hmax + 1), np.int64)
@@ -325,21 +323,16 @@ def metacal_spectra(
     rwy = np.empty((nsets, 2 * hmax + 1, w, hmax + 1), np.float32)
     for i in range(half.shape[0]):
         _extend(img[i], noise[i] if has_noise else img[i], psf[psf_index[i]], has_noise,
-                fused[i], rot[i], npad, oy, ox, wrap, span, grid)
+                npad, oy, ox, wrap, span, grid)
         h = half[i]
-        kmax2 = maxk2[i]
-        ja, jb, jc, jd = jinv_t[i, 0, 0], jinv_t[i, 0, 1], jinv_t[i, 1, 0], jinv_t[i, 1, 1]
-        ra, rb, rc, rd = rot_t[i, 0, 0], rot_t[i, 0, 1], rot_t[i, 1, 0], rot_t[i, 1, 1]
         new_weights = i == 0 or not same_geometry[i]
+        # pass 1: gathers
         for s in range(nsets):
-            ti = set_img_out[s]
-            tn = set_noise_out[s] if has_noise else -1
-            if ti < 0 and tn < 0:
+            if set_img_out[s] < 0 and (set_noise_out[s] < 0 or not has_noise):
                 continue
             ma, mb = set_mt[i, s, 0, 0], set_mt[i, s, 0, 1]
             mc, md = set_mt[i, s, 1, 0], set_mt[i, s, 1, 1]
-            separable = mb == 0.0 and mc == 0.0
-            if separable:
+            if mb == 0.0 and mc == 0.0:
                 if new_weights:
                     for ix in range(hmax + 1):
                         tab_x0[s, ix] = _weights(ma * ix * dk_out * inv_d, coeffs, wk) + ox
@@ -350,7 +343,35 @@ def metacal_spectra(
                                                  wk) + oy
                         for tap in range(w):
                             tab_y[s, iy, tap] = wk[tap]
-                _two_pass(grid, h, hmax, tab_x[s], tab_y[s], tab_x0[s], tab_y0[s], xrows, sep)
+                _two_pass(grid, h, hmax, tab_x[s], tab_y[s], tab_x0[s], tab_y0[s], xrows,
+                          vals[s])
+                continue
+            for iy in range(hmax - h, hmax + h + 1):
+                if new_weights:
+                    ky = (iy - hmax) * dk_out
+                    _row_weights(ma, mb, ky, h, dk_out, inv_d, coeffs, ox, rx0[s, iy],
+                                 rfrac, racc, rwx[s, iy])
+                    _row_weights(mc, md, ky, h, dk_out, inv_d, coeffs, oy, ry0[s, iy],
+                                 rfrac, racc, rwy[s, iy])
+                for ix in range(h + 1):
+                    _gather6(grid, ry0[s, iy, ix], rx0[s, iy, ix], rwx[s, iy], rwy[s, iy],
+                             ix, vals[s, iy, ix])
+        # pass 2: deconvolve, reconvolve, centre, accumulate
+        kmax2 = maxk2[i]
+        for s in range(nsets):
+            ti = set_img_out[s]
+            tn = set_noise_out[s] if has_noise else -1
+            if ti < 0 and tn < 0:
+                continue
+            se = img_set[tn] if tn >= 0 else 0
+            # |J^-T M^T k|^2 = p00 kx^2 + 2 p01 kx ky + p11 ky^2: the PSF maxk circle
+            a00 = jinv_t[i, 0, 0] * set_mt[i, s, 0, 0] + jinv_t[i, 0, 1] * set_mt[i, s, 1, 0]
+            a01 = jinv_t[i, 0, 0] * set_mt[i, s, 0, 1] + jinv_t[i, 0, 1] * set_mt[i, s, 1, 1]
+            a10 = jinv_t[i, 1, 0] * set_mt[i, s, 0, 0] + jinv_t[i, 1, 1] * set_mt[i, s, 1, 0]
+            a11 = jinv_t[i, 1, 0] * set_mt[i, s, 0, 1] + jinv_t[i, 1, 1] * set_mt[i, s, 1, 1]
+            p00 = a00 * a00 + a10 * a10
+            p01 = a00 * a01 + a10 * a11
+            p11 = a01 * a01 + a11 * a11
             for iy in range(hmax - h, hmax + h + 1):
                 jy = iy - hmax
                 ky = jy * dk_out
@@ -358,78 +379,157 @@ def metacal_spectra(
                 # both land on the Nyquist row (summed, as GalSim wraps)
                 row = jy % nout
                 mrow = (-jy) % nout
-                if not separable and new_weights:
-                    _row_weights(ma, mb, ky, h, dk_out, inv_d, coeffs, ox, rx0[s, iy],
-                                 rfrac, racc, rwx[s, iy])
-                    _row_weights(mc, md, ky, h, dk_out, inv_d, coeffs, oy, ry0[s, iy],
-                                 rfrac, racc, rwy[s, iy])
-                for ix in range(h + 1):
-                    kx = ix * dk_out
-                    qx = ma * kx + mb * ky
-                    qy = mc * kx + md * ky
-                    ux = ja * qx + jb * qy
-                    uy = jc * qx + jd * qy
-                    if ux * ux + uy * uy > kmax2:
-                        continue
-                    if separable:
-                        va = complex(sep[iy, ix, 0], sep[iy, ix, 1])
-                        vc = complex(sep[iy, ix, 2], sep[iy, ix, 3])
-                        vb = complex(sep[iy, ix, 4], sep[iy, ix, 5])
-                        ve = complex(sep[iy, ix, 6], sep[iy, ix, 7])
-                    else:
-                        va, vc, vb, ve = _gather8(grid, ry0[s, iy, ix], rx0[s, iy, ix],
-                                                  rwx[s, iy], rwy[s, iy], ix)
-                    g = kern[i, iy, ix]
-                    if ti >= 0:
-                        den = vb.real * vb.real + vb.imag * vb.imag
-                        if den == 0.0:
-                            bad[i] = True
-                        else:
-                            d = vb.conjugate() * (1.0 / den) * g
-                            _put(out, i, ti, row, mrow, ix, nout, nyq_sum,
-                                 va * d * ph_img_x[i, s, ix] * ph_img_y[i, s, iy])
-                    if tn < 0:
-                        continue
-                    px = ra * qx + rb * qy
-                    py = rc * qx + rd * qy
-                    if not fused[i]:
-                        # rotated PSF off the lattice: B(Q^T q), a second gather
-                        x1 = _weights(px * inv_d, coeffs, wk) + ox
-                        for tap in range(w):
-                            vx[tap] = wk[tap]
-                        y1 = _weights(py * inv_d, coeffs, wk) + oy
-                        for tap in range(w):
-                            vy[tap] = wk[tap]
-                        ve = _gather_psf(grid, y1, x1, vx, vy)
-                    den = ve.real * ve.real + ve.imag * ve.imag
-                    if den == 0.0:
+                lo, hi = _inside(p00, p01 * ky, p11 * ky * ky - kmax2, dk_out, h)
+                if ti >= 0:
+                    nbad = _image_path(vals[s], kern[i], ph_img_x[i, s], ph_img_y[i, s, iy],
+                                       out[i, ti], iy, row, mrow, lo, hi, nout, nyq_sum)
+                    if nbad:
                         bad[i] = True
-                        continue
-                    z = ve.conjugate() * (1.0 / den) * g
-                    if use_uhat[i]:
-                        num = _uhat(qx, uhat_table, uhat_dk) * _uhat(qy, uhat_table, uhat_dk)
-                        dd = _uhat(px, uhat_table, uhat_dk) * _uhat(py, uhat_table, uhat_dk)
-                        if dd == 0.0:
-                            bad[i] = True
-                            continue
-                        z *= num / dd
-                    _put(out, i, tn, row, mrow, ix, nout, nyq_sum,
-                         vc * z * ph_n_x[i, s, ix] * ph_n_y[i, s, iy])
+                if tn < 0:
+                    continue
+                if fused[i]:
+                    nbad = _noise_path_lattice(
+                        vals[s], vals[se], rot_index[i], kern[i], ph_n_x[i, s],
+                        ph_n_y[i, s, iy], out[i, tn], iy, jy, hmax, row, mrow, lo, hi, nout,
+                        nyq_sum)
+                else:
+                    nbad = _noise_path_offlattice(
+                        vals[s], grid, set_mt[i, s], rot_t[i], kern[i], ph_n_x[i, s],
+                        ph_n_y[i, s, iy], out[i, tn], iy, ky, row, mrow, lo, hi, nout,
+                        nyq_sum, coeffs, inv_d, ox, oy, dk_out, use_uhat[i], uhat_table,
+                        uhat_dk, wk, vx, vy)
+                if nbad:
+                    bad[i] = True
 
 
 @nb.njit(cache=True, inline="always")
-def _extend(img, noise, psf, has_noise, fused, rot, npad, oy, ox, wrap, span, out):
-    """One object's interleaved, periodically extended full k planes (float32 view).
+def _inside(c2, c1, c0, dk, h):
+    """Columns ``ix`` in [0, h] with ``c2 kx^2 + 2 c1 kx + c0 <= 0`` (``kx = ix dk``).
+
+    The PSF maxk cut on one output row (an interval: ``c2 > 0``); ``lo > hi`` if none.
+    """
+    disc = c1 * c1 - c2 * c0
+    if disc < 0.0:
+        return 1, 0
+    r = np.sqrt(disc)
+    k_lo = (-c1 - r) / c2
+    k_hi = (-c1 + r) / c2
+    lo = max(int(np.ceil(k_lo / dk)), 0)
+    hi = min(int(np.floor(k_hi / dk)), h)
+    # the roots are rounded: settle the end points with the exact test
+    while lo <= hi and (c2 * (lo * dk) + 2.0 * c1) * (lo * dk) + c0 > 0.0:
+        lo += 1
+    while lo > 0 and (c2 * ((lo - 1) * dk) + 2.0 * c1) * ((lo - 1) * dk) + c0 <= 0.0:
+        lo -= 1
+    while hi >= lo and (c2 * (hi * dk) + 2.0 * c1) * (hi * dk) + c0 > 0.0:
+        hi -= 1
+    while hi < h and (c2 * ((hi + 1) * dk) + 2.0 * c1) * ((hi + 1) * dk) + c0 <= 0.0:
+        hi += 1
+    return lo, hi
+
+
+@nb.njit(cache=True, inline="always")
+def _image_path(vals, kern, phx, phy, out, iy, row, mrow, lo, hi, nout, nyq_sum):
+    """``A conj(B) / |B|^2 K`` times the phases on one row; returns how many B were 0.
+
+    Columns below Nyquist are a branch-free loop (plain stores into the row);
+    the Nyquist and beyond-Nyquist columns wrap as in :func:`_put`.
+    """
+    nbad = 0
+    top = min(hi, nout // 2 - 1)
+    for ix in range(lo, top + 1):
+        br = vals[iy, ix, 4]
+        bi = vals[iy, ix, 5]
+        den = br * br + bi * bi
+        nbad += den == 0.0
+        d = complex(br, -bi) * (1.0 / den) * kern[iy, ix]
+        out[row, ix] += complex(vals[iy, ix, 0], vals[iy, ix, 1]) * d * phx[ix] * phy
+    for ix in range(max(lo, top + 1), hi + 1):
+        br = vals[iy, ix, 4]
+        bi = vals[iy, ix, 5]
+        den = br * br + bi * bi
+        if den == 0.0:
+            nbad += 1
+            continue
+        d = complex(br, -bi) * (1.0 / den) * kern[iy, ix]
+        _put_row(out, row, mrow, ix, nout, nyq_sum,
+                 complex(vals[iy, ix, 0], vals[iy, ix, 1]) * d * phx[ix] * phy)
+    return nbad
+
+
+@nb.njit(cache=True, inline="always")
+def _noise_path_lattice(vals, vals_e, rot, kern, phx, phy, out, iy, jy, hmax, row, mrow, lo,
+                        hi, nout, nyq_sum):
+    """``C conj(E) / |E|^2 K`` on one row, E read from the image set at ``Q^T k``."""
+    nbad = 0
+    top = min(hi, nout // 2 - 1)
+    for ix in range(lo, hi + 1):
+        ex = rot[0, 0] * ix + rot[0, 1] * jy
+        ey = rot[1, 0] * ix + rot[1, 1] * jy
+        if ex >= 0:
+            er = vals_e[ey + hmax, ex, 4]
+            ei = vals_e[ey + hmax, ex, 5]
+        else:  # Hermitian symmetry: E(-p) = conj(E(p))
+            er = vals_e[hmax - ey, -ex, 4]
+            ei = -vals_e[hmax - ey, -ex, 5]
+        den = er * er + ei * ei
+        nbad += den == 0.0
+        z = complex(vals[iy, ix, 2], vals[iy, ix, 3]) * (complex(er, -ei) * (1.0 / den)
+                                                          * kern[iy, ix]) * phx[ix] * phy
+        if ix <= top:
+            out[row, ix] += z
+        elif den != 0.0:
+            _put_row(out, row, mrow, ix, nout, nyq_sum, z)
+    return nbad
+
+
+@nb.njit(cache=True, inline="always")
+def _noise_path_offlattice(vals, grid, mt, rot_t, kern, phx, phy, out, iy, ky, row, mrow, lo,
+                           hi, nout, nyq_sum, coeffs, inv_d, ox, oy, dk_out, use_uhat,
+                           uhat_table, uhat_dk, wk, vx, vy):
+    """``C conj(E) / |E|^2 K`` on one row, ``E = B(Q^T q)`` a second gather."""
+    nbad = 0
+    w = KERNEL_WIDTH
+    for ix in range(lo, hi + 1):
+        kx = ix * dk_out
+        qx = mt[0, 0] * kx + mt[0, 1] * ky
+        qy = mt[1, 0] * kx + mt[1, 1] * ky
+        px = rot_t[0, 0] * qx + rot_t[0, 1] * qy
+        py = rot_t[1, 0] * qx + rot_t[1, 1] * qy
+        x1 = _weights(px * inv_d, coeffs, wk) + ox
+        for tap in range(w):
+            vx[tap] = wk[tap]
+        y1 = _weights(py * inv_d, coeffs, wk) + oy
+        for tap in range(w):
+            vy[tap] = wk[tap]
+        e = _gather_psf(grid, y1, x1, vx, vy)
+        den = e.real * e.real + e.imag * e.imag
+        if den == 0.0:
+            nbad += 1
+            continue
+        z = e.conjugate() * (1.0 / den) * kern[iy, ix]
+        if use_uhat:
+            num = _uhat(qx, uhat_table, uhat_dk) * _uhat(qy, uhat_table, uhat_dk)
+            dd = _uhat(px, uhat_table, uhat_dk) * _uhat(py, uhat_table, uhat_dk)
+            if dd == 0.0:
+                nbad += 1
+                continue
+            z *= num / dd
+        _put_row(out, row, mrow, ix, nout, nyq_sum,
+                 complex(vals[iy, ix, 2], vals[iy, ix, 3]) * z * phx[ix] * phy)
+    return nbad
+
+
+@nb.njit(cache=True, inline="always")
+def _extend(img, noise, psf, has_noise, npad, oy, ox, wrap, span, out):
+    """One object's interleaved, periodically extended full k planes (float32).
 
     ``out[e_y, e_x, 2 ch:2 ch + 2]`` is channel ``ch`` (re, im) at ``m = (e_x - ox,
-    e_y - oy)``: image, noise (zero unless ``has_noise``), PSF, and the PSF at ``rot m``
-    (an integer lattice rotation; zero unless ``fused``). The inputs are rfft2 half
-    planes; the negative-kx half comes from Hermitian symmetry. ``wrap[v + span]`` is
-    ``v mod npad``.
+    e_y - oy)``: image, noise (zero unless ``has_noise``) and PSF. The inputs are rfft2
+    half planes; the negative-kx half comes from Hermitian symmetry. ``wrap[v + span]``
+    is ``v mod npad``.
     """
     nh = npad // 2
-    a, b = rot[0, 0], rot[0, 1]
-    c, d = rot[1, 0], rot[1, 1]
     for ey in range(out.shape[0]):
         my = ey - oy
         for ex in range(out.shape[1]):
@@ -456,15 +556,3 @@ def _extend(img, noise, psf, has_noise, fused, rot, npad, oy, ox, wrap, span, ou
                 out[ey, ex, 3] = 0.0
             out[ey, ex, 4] = zp.real
             out[ey, ex, 5] = zp.imag
-            if fused:
-                tx = wrap[a * mx + b * my + span]
-                ty = wrap[c * mx + d * my + span]
-                if tx <= nh:
-                    zr = psf[ty, tx]
-                else:
-                    zr = psf[wrap[span - ty], npad - tx].conjugate()
-                out[ey, ex, 6] = zr.real
-                out[ey, ex, 7] = zr.imag
-            else:
-                out[ey, ex, 6] = 0.0
-                out[ey, ex, 7] = 0.0
