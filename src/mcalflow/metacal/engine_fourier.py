@@ -31,11 +31,13 @@ size, so it is oversampled ~4x and more accurate still (its transform is ~1e-4 a
 Nyquist and is divided by). Weights are Horner polynomials fitted to ``phi`` (no
 ``exp`` in the loop), tabulated per row/column when a set is axis-aligned (such a set is
 interpolated in two 1-d passes, kx then ky: ~3x fewer operations). One forward
-FFT per image, noise and PSF serves every type; the PSF rotated for fixnoise is, for a
-lattice rotation (square pixels), the same grid re-indexed, else a second gather. The
-four grids are interleaved (image, noise, PSF, rotated PSF) so that one gather (8
-contiguous floats per tap) serves the image and noise paths of a type and their
-deconvolutions. Interpolation weights depend only on the Jacobian and the drawn range
+FFT per image, noise and PSF serves every type. The three grids are interleaved so that
+one gather (6 contiguous floats per tap) serves the image and noise paths of a set and
+their PSF. The PSF rotated by ``Q`` for fixnoise needs no gather of its own when ``Q``
+is a lattice rotation (square pixels): a 90-degree rotation negates a shear,
+``Q M(g) Q^T = M(-g)``, so ``B(Q^T M(-g)^T k) = B(M(g)^T Q^T k)``, the PSF already
+gathered for the image path of the same type at the output point ``Q^T k`` (on the
+output grid); otherwise it is a second gather. Interpolation weights depend only on the Jacobian and the drawn range
 and are reused between consecutive objects that share them (simulations, coadd cells):
 the same values either way, so batch composition does not change an object's bits.
 
