@@ -200,3 +200,18 @@ def test_deterministic_and_batch_independent():
         order = np.array([4, 1, 5, 0, 3, 2])
         shuffled = get_metacal(mixed.subset(order), cfg).images
         assert np.array_equal(shuffled, a[:, order])
+
+
+def test_lattice_shortcut_only_for_signed_permutations():
+    """The fixnoise lattice identity needs Q^T to map the square output band onto itself:
+    an integer Q that is not orthogonal (a strongly skewed pixel) takes the general path."""
+    from mcalflow.metacal.engine_fourier import _is_conformal_rotation
+
+    rot = np.array([[[0.0, -1.0], [1.0, 0.0]], [[0.0, 1.0], [-1.0, 0.0]],
+                    [[1.0, -2.0], [1.0, -1.0]], [[0.3, -1.0], [1.0, 0.0]]])
+    np.testing.assert_array_equal(_is_conformal_rotation(rot), [True, True, False, False])
+    # a pixel whose -90 degree PSF rotation is exactly [[1, -2], [1, -1]] in pixels
+    pjac = np.array([[-0.1531286, -0.06069524], [-0.21382384, 0.36695243]])
+    batch = noisy_batch(jacobian=pjac[:, ::-1].copy(), n=2, seed=5)
+    mcal = get_metacal(batch, MetacalConfig(engine="fourier"))
+    assert np.all(mcal.flags == 0) and np.isfinite(mcal.images).all()

@@ -37,9 +37,10 @@ their PSF. The PSF rotated by ``Q`` for fixnoise needs no gather of its own when
 is a lattice rotation (square pixels): a 90-degree rotation negates a shear,
 ``Q M(g) Q^T = M(-g)``, so ``B(Q^T M(-g)^T k) = B(M(g)^T Q^T k)``, the PSF already
 gathered for the image path of the same type at the output point ``Q^T k`` (on the
-output grid); otherwise it is a second gather. Interpolation weights depend only on the Jacobian and the drawn range
-and are reused between consecutive objects that share them (simulations, coadd cells):
-the same values either way, so batch composition does not change an object's bits.
+output grid); otherwise it is a second gather. Interpolation weights depend only on
+the Jacobian and the drawn range and are reused between consecutive objects that share
+them (simulations, coadd cells): the same values either way, so batch composition does
+not change an object's bits.
 
 *Precision.* The forward transforms and the output spectra / inverse transforms are
 single precision (complex64): rounding ~1e-7 relative, 2e-7 of the noise sigma in the
@@ -446,8 +447,16 @@ def _unique_stamps(arr) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _is_conformal_rotation(rot: np.ndarray) -> np.ndarray:
-    """Per object: True when the rotated PSF lies on the pixel lattice (U cancels exactly)."""
-    return np.isclose(rot, np.round(rot), rtol=0, atol=1e-12).all(axis=(1, 2))
+    """Per object: True when ``Q`` is a signed permutation (a lattice rotation).
+
+    Then the rotated PSF lies on the pixel lattice (U cancels exactly) and ``Q^T`` maps
+    the square output band onto itself (the lattice identity of the noise path).
+    """
+    integer = np.isclose(rot, np.round(rot), rtol=0, atol=1e-12).all(axis=(1, 2))
+    r = np.round(rot)
+    orthogonal = np.isclose(np.einsum("nji,njk->nik", r, r), np.eye(2), rtol=0,
+                            atol=1e-12).all(axis=(1, 2))
+    return integer & orthogonal
 
 
 def _kernel_spectrum(kernels: Kernels, pjac, jinv_t, kx, ky) -> np.ndarray:
