@@ -1,9 +1,11 @@
-"""The Dask graph: object ranges -> StampBatch -> measure_batch -> Parquet part + sums.
+"""The Dask graph: object ranges -> StampBatch -> measure_batch -> Parquet part -> sums.
 
 Pure functions only: :func:`plan_parts` lists the work, :func:`run_part` does one
 part on a worker, :func:`build_graph` wires them into a ``dask.bag`` reduction to one
 ShearSums. Parts are named by (input, start), so a re-run finds finished parts and
-reads their stored sums instead of measuring again (resume).
+sums their stored rows instead of measuring again (resume). The sums of a part are
+always computed from the rows exactly as stored (cast to the catalog schema), so a
+resumed run adds the same numbers as a fresh one.
 """
 
 from __future__ import annotations
@@ -17,13 +19,11 @@ import pyarrow as pa
 
 from mcalflow.batch import measure_batch
 from mcalflow.config import MetacalConfig
-from mcalflow.io.catalog import part_name, write_atomic, write_part
+from mcalflow.io.catalog import conform, part_name, read_catalog, write_part
 from mcalflow.io.inputs import open_input
 from mcalflow.stats.dask import aggregate
 from mcalflow.stats.patches import assign_patches, patches_from_groups
-from mcalflow.stats.sums import ShearSums
-
-SUMS_SUFFIX = ".sums.nc"
+from mcalflow.stats.sums import ShearSums, required_columns
 
 
 @dataclass(frozen=True)
@@ -36,7 +36,7 @@ class Part:
         Input path (MEDS file or Zarr store).
     start, stop : int
     path : str
-        Destination Parquet part; its stored sums sit beside it (``*.sums.nc``).
+        Destination Parquet part.
     half : str or None
         ``"plus"``/``"minus"`` for members of paired simulations.
     """
@@ -47,13 +47,9 @@ class Part:
     path: str
     half: str | None = None
 
-    @property
-    def sums_path(self) -> str:
-        return self.path[: -len(".parquet")] + SUMS_SUFFIX
-
     def is_complete(self) -> bool:
-        """Both the part and its sums exist (the part is renamed into place last)."""
-        return os.path.exists(self.path) and os.path.exists(self.sums_path)
+        """The part exists (parts are written atomically: whole or absent)."""
+        return os.path.exists(self.path)
 
 
 @dataclass(frozen=True, eq=False)
@@ -92,6 +88,10 @@ class SumsSpec:
             patch[need] = patches_from_groups(ids, self.npatch)
         index = table.column_names.index("patch")
         return table.set_column(index, table.schema.field("patch"), pa.array(patch))
+
+    def columns(self) -> list[str]:
+        """Catalog columns :meth:`sums` reads."""
+        return required_columns(list(self.cuts), patch="patch")
 
     def sums(self, table, half: str | None) -> ShearSums:
         """ShearSums of one measured table; patches are ``patch mod npatch``."""
@@ -137,19 +137,18 @@ def plan_parts(
 
 
 def run_part(part: Part, config: MetacalConfig, spec: SumsSpec) -> ShearSums:
-    """Measure one part (or read its stored sums when it is complete already).
+    """Measure one part, or sum its stored rows when it is complete already.
 
-    The sums are written before the Parquet part is renamed into place, so a part on
-    disk always has its sums, and an interrupted run never leaves a partial part.
+    Sums come from the conformed table, the rows exactly as written, so they do not
+    depend on whether the part was measured now or read back by a resumed run (and
+    there is no second file per part to keep in step with it).
     """
     if part.is_complete():
-        return ShearSums.open(part.sums_path)
+        return spec.sums(read_catalog([part.path], columns=spec.columns()), part.half)
     batch = open_input(part.input).read_batch(part.start, part.stop)
-    table = spec.fill_patches(measure_batch(batch, config))
-    sums = spec.sums(table, part.half)
-    write_atomic(part.sums_path, sums.to_netcdf)
+    table = conform(spec.fill_patches(measure_batch(batch, config)))
     write_part(table, part.path)
-    return sums
+    return spec.sums(table, part.half)
 
 
 def build_graph(parts: list[Part], config: MetacalConfig, spec: SumsSpec, split_every: int = 8):

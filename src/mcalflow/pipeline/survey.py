@@ -2,8 +2,8 @@
 
 A survey is a list of inputs (MEDS files, Zarr stores, glob patterns) or a simulation
 directory with ``sim.json`` (paired members become the ``plus``/``minus`` halves).
-Outputs in ``DIR``: ``catalog/*.parquet`` (one part per range, each with its stored
-sums), ``sums.nc`` (the reduced ShearSums), ``summary.json`` and ``run.json``
+Outputs in ``DIR``: ``catalog/*.parquet`` (one part per range; a resumed run sums the
+parts already there), ``sums.nc`` (the reduced ShearSums), ``summary.json`` and ``run.json``
 (what was run, so ``summarize`` can re-cut the catalog without re-measuring).
 """
 
@@ -25,7 +25,7 @@ from mcalflow.stats.bias import paired_mc
 from mcalflow.stats.cuts import parse_cuts
 from mcalflow.stats.estimate import format_table
 from mcalflow.stats.patches import fit_patch_centers
-from mcalflow.stats.sums import DEFAULT_CUTS, ShearSums, required_columns
+from mcalflow.stats.sums import DEFAULT_CUTS, ShearSums
 
 RUN_JSON = "run.json"
 #: columns of the per-cut table printed by `mcalflow run` / `summarize`
@@ -261,10 +261,9 @@ def summarize_catalog(out: str, cuts, npatch: int | None = None) -> tuple[ShearS
     spec = SumsSpec(cuts=tuple(cuts), npatch=npatch or run["npatch"], step=run["config"]["step"])
     parse_cuts(list(cuts))
     halves = run.get("halves")
-    columns = required_columns(list(cuts), patch="patch")
     total_sums = None
     for p in run["parts"]:
-        table = read_catalog([os.path.join(out, "catalog", p["name"])], columns=columns)
+        table = read_catalog([os.path.join(out, "catalog", p["name"])], columns=spec.columns())
         s = spec.sums(table, halves[p["input"]] if halves else None)
         total_sums = s if total_sums is None else total_sums + s
     shear = tuple(run["shear"]) if run.get("shear") else None
