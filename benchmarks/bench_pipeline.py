@@ -64,9 +64,12 @@ def main() -> None:
 
         batch = MEDSFile(meds).read_batch(0, min(args.n_engine, args.n))
         measure_batch(batch.subset(slice(0, 8)), cfg)  # compile numba kernels
-        t0 = time.perf_counter()
-        measure_batch(batch, cfg)
-        engine_rate = len(batch) / (time.perf_counter() - t0)
+        best = np.inf
+        for _ in range(3):  # best of 3: the box is shared and noisy
+            t0 = time.perf_counter()
+            measure_batch(batch, cfg)
+            best = min(best, time.perf_counter() - t0)
+        engine_rate = len(batch) / best
 
         rows = [("engine alone, 1 process", len(batch), engine_rate, np.nan, np.nan)]
         for workers in (1, 2):
