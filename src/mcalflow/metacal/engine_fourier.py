@@ -462,11 +462,20 @@ def _is_conformal_rotation(rot: np.ndarray) -> np.ndarray:
 def _kernel_spectrum(kernels: Kernels, pjac, jinv_t, kx, ky) -> np.ndarray:
     """Kernel transform on the output half plane (rows ky = -pi..pi), pixel frame."""
     if kernels.image is None:
-        kxx, kyy = np.meshgrid(kx, ky)
-        ux = jinv_t[:, 0, 0, None, None] * kxx + jinv_t[:, 0, 1, None, None] * kyy
-        uy = jinv_t[:, 1, 0, None, None] * kxx + jinv_t[:, 1, 1, None, None] * kyy
+        # |J^-T k|^2 = q00 kx^2 + 2 q01 kx ky + q11 ky^2: a separable product of 1-d
+        # Gaussians, times the cross term only where the WCS is not conformal
         s2 = np.where(np.isfinite(kernels.sigma), kernels.sigma, 1.0) ** 2
-        return np.exp(-0.5 * s2[:, None, None] * (ux**2 + uy**2)).astype(np.complex128)
+        q00 = jinv_t[:, 0, 0] ** 2 + jinv_t[:, 1, 0] ** 2
+        q01 = jinv_t[:, 0, 0] * jinv_t[:, 0, 1] + jinv_t[:, 1, 0] * jinv_t[:, 1, 1]
+        q11 = jinv_t[:, 0, 1] ** 2 + jinv_t[:, 1, 1] ** 2
+        gx = np.exp(-0.5 * (s2 * q00)[:, None] * kx**2)
+        gy = np.exp(-0.5 * (s2 * q11)[:, None] * ky**2)
+        out = np.zeros((len(s2), len(ky), len(kx)), np.complex128)
+        out.real = gy[:, :, None] * gx[:, None, :]
+        cross = np.flatnonzero(q01 != 0.0)
+        if len(cross):
+            out.real[cross] *= np.exp(-(s2 * q01)[cross, None, None] * np.outer(ky, kx))
+        return out
     img = np.where(np.isfinite(kernels.image), kernels.image, 0.0)
     _, ky_n, kx_n = img.shape
     # exact DTFT about the stamp's true centre, times the interpolant's transform

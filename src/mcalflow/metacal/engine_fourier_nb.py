@@ -437,13 +437,28 @@ def _image_path(vals, kern, phx, phy, out, iy, row, mrow, lo, hi, nout, nyq_sum)
     """
     nbad = 0
     top = min(hi, nout // 2 - 1)
+    pyr = phy.real
+    pyi = phy.imag
     for ix in range(lo, top + 1):
-        br = vals[iy, ix, 4]
-        bi = vals[iy, ix, 5]
+        # A conj(B) / |B|^2 K phx phy in real arithmetic (the loop's hot path)
+        br = np.float64(vals[iy, ix, 4])
+        bi = np.float64(vals[iy, ix, 5])
+        ar = np.float64(vals[iy, ix, 0])
+        ai = np.float64(vals[iy, ix, 1])
         den = br * br + bi * bi
         nbad += den == 0.0
-        d = complex(br, -bi) * (1.0 / den) * kern[iy, ix]
-        out[row, ix] += complex(vals[iy, ix, 0], vals[iy, ix, 1]) * d * phx[ix] * phy
+        inv = 1.0 / den
+        kr = kern[iy, ix].real
+        ki = kern[iy, ix].imag
+        dr = (br * kr + bi * ki) * inv
+        di = (br * ki - bi * kr) * inv
+        tr = ar * dr - ai * di
+        tm = ar * di + ai * dr
+        xr = phx[ix].real
+        xi = phx[ix].imag
+        ur = tr * xr - tm * xi
+        ui = tr * xi + tm * xr
+        out[row, ix] += complex(ur * pyr - ui * pyi, ur * pyi + ui * pyr)
     for ix in range(max(lo, top + 1), hi + 1):
         br = vals[iy, ix, 4]
         bi = vals[iy, ix, 5]
@@ -463,6 +478,8 @@ def _noise_path_lattice(vals, vals_e, rot, kern, phx, phy, out, iy, jy, hmax, ro
     """``C conj(E) / |E|^2 K`` on one row, E read from the image set at ``Q^T k``."""
     nbad = 0
     top = min(hi, nout // 2 - 1)
+    pyr = phy.real
+    pyi = phy.imag
     for ix in range(lo, hi + 1):
         ex = rot[0, 0] * ix + rot[0, 1] * jy
         ey = rot[1, 0] * ix + rot[1, 1] * jy
@@ -472,10 +489,25 @@ def _noise_path_lattice(vals, vals_e, rot, kern, phx, phy, out, iy, jy, hmax, ro
         else:  # Hermitian symmetry: E(-p) = conj(E(p))
             er = vals_e[hmax - ey, -ex, 4]
             ei = -vals_e[hmax - ey, -ex, 5]
+        er = np.float64(er)
+        ei = np.float64(ei)
         den = er * er + ei * ei
         nbad += den == 0.0
-        z = complex(vals[iy, ix, 2], vals[iy, ix, 3]) * (complex(er, -ei) * (1.0 / den)
-                                                          * kern[iy, ix]) * phx[ix] * phy
+        # C conj(E) / |E|^2 K phx phy in real arithmetic, as in _image_path
+        inv = 1.0 / den
+        kr = kern[iy, ix].real
+        ki = kern[iy, ix].imag
+        dr = (er * kr + ei * ki) * inv
+        di = (er * ki - ei * kr) * inv
+        cr = np.float64(vals[iy, ix, 2])
+        ci = np.float64(vals[iy, ix, 3])
+        tr = cr * dr - ci * di
+        tm = cr * di + ci * dr
+        xr = phx[ix].real
+        xi = phx[ix].imag
+        ur = tr * xr - tm * xi
+        ui = tr * xi + tm * xr
+        z = complex(ur * pyr - ui * pyi, ur * pyi + ui * pyr)
         if ix <= top:
             out[row, ix] += z
         elif den != 0.0:
