@@ -300,13 +300,8 @@ def _ring_maxk_full(arr: np.ndarray, npad: int) -> np.ndarray:
     fy = np.abs(np.fft.fftfreq(npad) * npad)
     fx = np.arange(npad // 2 + 1)
     ring = np.maximum(fy[:, None], fx[None, :]).astype(np.int64).ravel()
-    nring = npad // 2 + 1
-    peak = np.zeros((n, nring))
-    flat = amp.reshape(n, -1)
-    for i in range(n):
-        np.maximum.at(peak[i], ring, flat[i])
-    above = peak > MAXK_THRESHOLD
-    last = np.where(above.any(axis=1), nring - 1 - np.argmax(above[:, ::-1], axis=1), 0)
+    # the outermost ring holding any value above the threshold (0 if none)
+    last = np.where(amp.reshape(n, -1) > MAXK_THRESHOLD, ring[None, :], 0).max(axis=1)
     return (last + 1) * 2 * np.pi / npad
 
 
