@@ -411,7 +411,7 @@ def _chunk(image, psf, jacobian, row0, col0, psf_row0, psf_col0, kernels, types,
     kern = _kernel_spectrum(kernels, pjac, jinv_t, kx, ky)
     table = _uhat_table()
 
-    spec = np.zeros((n, len(types), nout, nout // 2 + 1), dtype=np.complex64)
+    spec = np.zeros((len(types), n, nout, nout // 2 + 1), dtype=np.complex64)
     bad = np.zeros(n, dtype=bool)
     img_set = np.full(len(types), -1, np.int64)  # the set making each type's image path
     img_set[img_out[img_out >= 0]] = np.flatnonzero(img_out >= 0)
@@ -421,11 +421,11 @@ def _chunk(image, psf, jacobian, row0, col0, psf_row0, psf_col0, kernels, types,
                     ph_img_x, ph_img_y, ph_n_x, ph_n_y, kern, jinv_t, maxk_psf**2, table, 1e-4,
                     ~conformal, nout, half, NYQUIST_SUM, same_geometry, spec, bad)
     # inverse: ky pass on the half plane, keep the stamp's rows, then the real kx pass
-    cols = sfft.ifft(spec, axis=2, workers=1)[:, :, :ny]
+    cols = sfft.ifft(spec, axis=2, workers=1, overwrite_x=True)[:, :, :ny]
     real = sfft.irfft(cols, n=nout, axis=3, workers=1)[..., :nx]
-    ok &= ~bad & np.isfinite(real).all(axis=(1, 2, 3))
-    real[~ok] = 0.0
-    return np.transpose(real, (1, 0, 2, 3)), ok
+    ok &= ~bad & np.isfinite(real).all(axis=(0, 2, 3))
+    real[:, ~ok] = 0.0
+    return real, ok
 
 
 def _unique_stamps(arr) -> tuple[np.ndarray, np.ndarray]:

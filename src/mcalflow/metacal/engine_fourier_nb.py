@@ -287,7 +287,7 @@ def metacal_spectra(
         leaving the half-plane value alone.
     same_geometry : bool (N,)
         Object ``i`` has the Jacobian and ``half`` of object ``i - 1``.
-    out : complex (N, ntypes, nout, nout // 2 + 1)
+    out : complex (ntypes, N, nout, nout // 2 + 1)
         Accumulated spectra in FFT row order (rfft2 layout); must be zero on entry.
     bad : bool (N,)
         Set where a deconvolution hit a zero PSF transform.
@@ -382,7 +382,7 @@ def metacal_spectra(
                 lo, hi = _inside(p00, p01 * ky, p11 * ky * ky - kmax2, dk_out, h)
                 if ti >= 0:
                     nbad = _image_path(vals[s], kern[i], ph_img_x[i, s], ph_img_y[i, s, iy],
-                                       out[i, ti], iy, row, mrow, lo, hi, nout, nyq_sum)
+                                       out[ti, i], iy, row, mrow, lo, hi, nout, nyq_sum)
                     if nbad:
                         bad[i] = True
                 if tn < 0:
@@ -390,12 +390,12 @@ def metacal_spectra(
                 if fused[i]:
                     nbad = _noise_path_lattice(
                         vals[s], vals[se], rot_index[i], kern[i], ph_n_x[i, s],
-                        ph_n_y[i, s, iy], out[i, tn], iy, jy, hmax, row, mrow, lo, hi, nout,
+                        ph_n_y[i, s, iy], out[tn, i], iy, jy, hmax, row, mrow, lo, hi, nout,
                         nyq_sum)
                 else:
                     nbad = _noise_path_offlattice(
                         vals[s], grid, set_mt[i, s], rot_t[i], kern[i], ph_n_x[i, s],
-                        ph_n_y[i, s, iy], out[i, tn], iy, ky, row, mrow, lo, hi, nout,
+                        ph_n_y[i, s, iy], out[tn, i], iy, ky, row, mrow, lo, hi, nout,
                         nyq_sum, coeffs, inv_d, ox, oy, dk_out, use_uhat[i], uhat_table,
                         uhat_dk, wk, vx, vy)
                 if nbad:
