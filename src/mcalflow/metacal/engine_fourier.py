@@ -78,7 +78,7 @@ from mcalflow.metacal.kernels import Kernels
 PAD_FACTOR = 2.0
 #: degree of the per-tap polynomial approximating the kernel
 POLY_DEGREE = 8
-#: objects per chunk (bounds the memory of the extended grids)
+#: objects per chunk (bounds the memory of the transforms and spectra; 16 measured fastest)
 CHUNK = 16
 #: minimum output FFT size beyond the stamp (real-space folding margin)
 OUT_MARGIN = 8
