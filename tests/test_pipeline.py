@@ -300,3 +300,14 @@ def test_run_yaml_errors_are_clear(tmp_path):
     good.write_text("kernel: symmetrize\nnpatch: 7\ncuts: 's2n > 5'\n")
     cfg, run = load_config(str(good), {"seed": 9, "batch_size": None})
     assert (cfg.kernel, cfg.seed, run["npatch"], run["cuts"]) == ("symmetrize", 9, 7, ["s2n > 5"])
+
+
+def test_local_workers_keep_freed_memory():
+    """LocalCluster workers run with the malloc settings that avoid page-faulting every
+    batch's temporaries in again (dask's nanny default trims at 64 KiB)."""
+    from mcalflow.pipeline.cluster import WORKER_MALLOC_ENV
+
+    with dask_client(workers=1, quiet=True) as client:
+        env = client.run(lambda: {k: os.environ.get(k) for k in WORKER_MALLOC_ENV})
+    (worker_env,) = env.values()
+    assert worker_env == {k: str(v) for k, v in WORKER_MALLOC_ENV.items()}

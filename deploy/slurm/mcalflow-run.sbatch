@@ -12,6 +12,22 @@ mkdir -p "$out"
 sched="$out/scheduler.json"
 rm -f "$sched"
 
+# workers keep freed heap memory (dask's nanny would trim it at 64 KiB, and every batch
+# would page-fault its temporaries in again: ~30% slower; see
+# mcalflow.pipeline.cluster.WORKER_MALLOC_ENV)
+export DASK_CONFIG="$out/dask-config"
+mkdir -p "$DASK_CONFIG"
+cat > "$DASK_CONFIG/mcalflow-workers.yaml" <<'YAML'
+distributed:
+  nanny:
+    pre-spawn-environ:
+      MALLOC_TRIM_THRESHOLD_: 268435456
+      MALLOC_MMAP_THRESHOLD_: 33554432
+      OMP_NUM_THREADS: 1
+      MKL_NUM_THREADS: 1
+      OPENBLAS_NUM_THREADS: 1
+YAML
+
 # scheduler on the first node, workers everywhere (one thread each: the kernels are
 # single-threaded and GalSim is not used from threads)
 srun --nodes 1 --ntasks 1 --exclusive dask scheduler --scheduler-file "$sched" &
