@@ -31,8 +31,9 @@ def _weights(t, coeffs, out):
 
     Returns the index of the first node; ``out[l]`` is the weight of node ``i0 + l``.
     Each tap's weight is a polynomial in the centred fractional offset,
-    ``coeffs[d, l]`` (highest power first), evaluated by Horner (double precision):
-    much cheaper than ``exp(sqrt(.))``.
+    ``coeffs[d, l]`` (highest power first), evaluated by Horner in double precision
+    (``out`` may be single: only the result is rounded): much cheaper than
+    ``exp(sqrt(.))``.
     """
     deg = coeffs.shape[0]
     w = coeffs.shape[1]
@@ -297,7 +298,6 @@ def metacal_spectra(
     hmax = kern.shape[2] - 1
     vx = np.empty(w, np.float32)
     vy = np.empty(w, np.float32)
-    wk = np.empty(w)
     dk_out = 2.0 * np.pi / nout
     inv_d = 1.0 / dgrid
     grid = np.empty((ey_n, ex_n, 6), np.float32)
@@ -335,14 +335,11 @@ def metacal_spectra(
             if mb == 0.0 and mc == 0.0:
                 if new_weights:
                     for ix in range(hmax + 1):
-                        tab_x0[s, ix] = _weights(ma * ix * dk_out * inv_d, coeffs, wk) + ox
-                        for tap in range(w):
-                            tab_x[s, ix, tap] = wk[tap]
+                        tab_x0[s, ix] = _weights(ma * ix * dk_out * inv_d, coeffs,
+                                                 tab_x[s, ix]) + ox
                     for iy in range(2 * hmax + 1):
                         tab_y0[s, iy] = _weights(md * (iy - hmax) * dk_out * inv_d, coeffs,
-                                                 wk) + oy
-                        for tap in range(w):
-                            tab_y[s, iy, tap] = wk[tap]
+                                                 tab_y[s, iy]) + oy
                 _two_pass(grid, h, hmax, tab_x[s], tab_y[s], tab_x0[s], tab_y0[s], xrows,
                           vals[s])
                 continue
@@ -397,7 +394,7 @@ def metacal_spectra(
                         vals[s], grid, set_mt[i, s], rot_t[i], kern[i], ph_n_x[i, s],
                         ph_n_y[i, s, iy], out[tn, i], iy, ky, row, mrow, lo, hi, nout,
                         nyq_sum, coeffs, inv_d, ox, oy, dk_out, use_uhat[i], uhat_table,
-                        uhat_dk, wk, vx, vy)
+                        uhat_dk, vx, vy)
                 if nbad:
                     bad[i] = True
 
@@ -429,6 +426,28 @@ def _inside(c2, c1, c0, dk, h):
 
 
 @nb.njit(cache=True, inline="always")
+def _path_value(ar, ai, br, bi, k, x, y):
+    """``A conj(B) / |B|^2 K x y`` in real arithmetic, and ``|B|^2`` (0: B vanished).
+
+    The deconvolved, reconvolved and centred value of one path at one point (image
+    path: image and PSF; noise path: noise and rotated PSF).
+    """
+    ar = np.float64(ar)
+    ai = np.float64(ai)
+    br = np.float64(br)
+    bi = np.float64(bi)
+    den = br * br + bi * bi
+    inv = 1.0 / den
+    dr = (br * k.real + bi * k.imag) * inv
+    di = (br * k.imag - bi * k.real) * inv
+    tr = ar * dr - ai * di
+    tm = ar * di + ai * dr
+    ur = tr * x.real - tm * x.imag
+    ui = tr * x.imag + tm * x.real
+    return complex(ur * y.real - ui * y.imag, ur * y.imag + ui * y.real), den
+
+
+@nb.njit(cache=True, inline="always")
 def _image_path(vals, kern, phx, phy, out, iy, row, mrow, lo, hi, nout, nyq_sum):
     """``A conj(B) / |B|^2 K`` times the phases on one row; returns how many B were 0.
 
@@ -437,38 +456,18 @@ def _image_path(vals, kern, phx, phy, out, iy, row, mrow, lo, hi, nout, nyq_sum)
     """
     nbad = 0
     top = min(hi, nout // 2 - 1)
-    pyr = phy.real
-    pyi = phy.imag
     for ix in range(lo, top + 1):
-        # A conj(B) / |B|^2 K phx phy in real arithmetic (the loop's hot path)
-        br = np.float64(vals[iy, ix, 4])
-        bi = np.float64(vals[iy, ix, 5])
-        ar = np.float64(vals[iy, ix, 0])
-        ai = np.float64(vals[iy, ix, 1])
-        den = br * br + bi * bi
+        z, den = _path_value(vals[iy, ix, 0], vals[iy, ix, 1], vals[iy, ix, 4],
+                             vals[iy, ix, 5], kern[iy, ix], phx[ix], phy)
         nbad += den == 0.0
-        inv = 1.0 / den
-        kr = kern[iy, ix].real
-        ki = kern[iy, ix].imag
-        dr = (br * kr + bi * ki) * inv
-        di = (br * ki - bi * kr) * inv
-        tr = ar * dr - ai * di
-        tm = ar * di + ai * dr
-        xr = phx[ix].real
-        xi = phx[ix].imag
-        ur = tr * xr - tm * xi
-        ui = tr * xi + tm * xr
-        out[row, ix] += complex(ur * pyr - ui * pyi, ur * pyi + ui * pyr)
+        out[row, ix] += z
     for ix in range(max(lo, top + 1), hi + 1):
-        br = vals[iy, ix, 4]
-        bi = vals[iy, ix, 5]
-        den = br * br + bi * bi
+        z, den = _path_value(vals[iy, ix, 0], vals[iy, ix, 1], vals[iy, ix, 4],
+                             vals[iy, ix, 5], kern[iy, ix], phx[ix], phy)
         if den == 0.0:
             nbad += 1
             continue
-        d = complex(br, -bi) * (1.0 / den) * kern[iy, ix]
-        _put_row(out, row, mrow, ix, nout, nyq_sum,
-                 complex(vals[iy, ix, 0], vals[iy, ix, 1]) * d * phx[ix] * phy)
+        _put_row(out, row, mrow, ix, nout, nyq_sum, z)
     return nbad
 
 
@@ -478,8 +477,6 @@ def _noise_path_lattice(vals, vals_e, rot, kern, phx, phy, out, iy, jy, hmax, ro
     """``C conj(E) / |E|^2 K`` on one row, E read from the image set at ``Q^T k``."""
     nbad = 0
     top = min(hi, nout // 2 - 1)
-    pyr = phy.real
-    pyi = phy.imag
     for ix in range(lo, hi + 1):
         ex = rot[0, 0] * ix + rot[0, 1] * jy
         ey = rot[1, 0] * ix + rot[1, 1] * jy
@@ -489,25 +486,9 @@ def _noise_path_lattice(vals, vals_e, rot, kern, phx, phy, out, iy, jy, hmax, ro
         else:  # Hermitian symmetry: E(-p) = conj(E(p))
             er = vals_e[hmax - ey, -ex, 4]
             ei = -vals_e[hmax - ey, -ex, 5]
-        er = np.float64(er)
-        ei = np.float64(ei)
-        den = er * er + ei * ei
+        z, den = _path_value(vals[iy, ix, 2], vals[iy, ix, 3], er, ei, kern[iy, ix], phx[ix],
+                             phy)
         nbad += den == 0.0
-        # C conj(E) / |E|^2 K phx phy in real arithmetic, as in _image_path
-        inv = 1.0 / den
-        kr = kern[iy, ix].real
-        ki = kern[iy, ix].imag
-        dr = (er * kr + ei * ki) * inv
-        di = (er * ki - ei * kr) * inv
-        cr = np.float64(vals[iy, ix, 2])
-        ci = np.float64(vals[iy, ix, 3])
-        tr = cr * dr - ci * di
-        tm = cr * di + ci * dr
-        xr = phx[ix].real
-        xi = phx[ix].imag
-        ur = tr * xr - tm * xi
-        ui = tr * xi + tm * xr
-        z = complex(ur * pyr - ui * pyi, ur * pyi + ui * pyr)
         if ix <= top:
             out[row, ix] += z
         elif den != 0.0:
@@ -518,22 +499,17 @@ def _noise_path_lattice(vals, vals_e, rot, kern, phx, phy, out, iy, jy, hmax, ro
 @nb.njit(cache=True, inline="always")
 def _noise_path_offlattice(vals, grid, mt, rot_t, kern, phx, phy, out, iy, ky, row, mrow, lo,
                            hi, nout, nyq_sum, coeffs, inv_d, ox, oy, dk_out, use_uhat,
-                           uhat_table, uhat_dk, wk, vx, vy):
+                           uhat_table, uhat_dk, vx, vy):
     """``C conj(E) / |E|^2 K`` on one row, ``E = B(Q^T q)`` a second gather."""
     nbad = 0
-    w = KERNEL_WIDTH
     for ix in range(lo, hi + 1):
         kx = ix * dk_out
         qx = mt[0, 0] * kx + mt[0, 1] * ky
         qy = mt[1, 0] * kx + mt[1, 1] * ky
         px = rot_t[0, 0] * qx + rot_t[0, 1] * qy
         py = rot_t[1, 0] * qx + rot_t[1, 1] * qy
-        x1 = _weights(px * inv_d, coeffs, wk) + ox
-        for tap in range(w):
-            vx[tap] = wk[tap]
-        y1 = _weights(py * inv_d, coeffs, wk) + oy
-        for tap in range(w):
-            vy[tap] = wk[tap]
+        x1 = _weights(px * inv_d, coeffs, vx) + ox
+        y1 = _weights(py * inv_d, coeffs, vy) + oy
         e = _gather_psf(grid, y1, x1, vx, vy)
         den = e.real * e.real + e.imag * e.imag
         if den == 0.0:
