@@ -115,7 +115,7 @@ def test_resume_equals_uninterrupted(meds_path, tmp_path):
     _, full = _run(meds_path, tmp_path / "full")
     out = tmp_path / "resumed"
     catalog = str(out / "catalog")
-    parts = plan_parts([meds_path], catalog, 16)
+    parts = plan_parts([meds_path], catalog, 16, config=MetacalConfig(seed=3))
     spec = SumsSpec(cuts=CUTS, npatch=6, step=0.01)
     run_part(parts[0], MetacalConfig(seed=3), spec)  # "stopped after 1 part"
     open(os.path.join(catalog, ".survey-0000000016.parquet.x.tmp"), "w").close()  # debris

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 import re
 import tempfile
@@ -14,6 +15,8 @@ from mcalflow.io.protocol import input_stem
 from mcalflow.schema import catalog_schema
 
 PART_SUFFIX = ".parquet"
+#: key of the part's provenance (input fingerprint, object range) in the Parquet footer
+PART_META_KEY = b"mcalflow.part"
 
 
 def part_name(input_name: str, start: int) -> str:
@@ -59,7 +62,7 @@ def conform(table: pa.Table) -> pa.Table:
         raise ValueError(f"table cannot be cast to the catalog schema: {err}") from err
 
 
-def write_part(table: pa.Table, path: str | os.PathLike) -> str:
+def write_part(table: pa.Table, path: str | os.PathLike, provenance: dict | None = None) -> str:
     """Write one catalog part atomically.
 
     The table is written to a temporary file in the destination directory, fsynced and
@@ -72,6 +75,10 @@ def write_part(table: pa.Table, path: str | os.PathLike) -> str:
         Measurement table; cast to :func:`mcalflow.schema.catalog_schema`.
     path : str or os.PathLike
         Destination ``.parquet`` file; its directory is created if needed.
+    provenance : dict, optional
+        JSON-able record of what the part was measured from (input, range, input
+        fingerprint), stored in the footer under :data:`PART_META_KEY` and read back by
+        :func:`part_info`.
 
     Returns
     -------
@@ -79,6 +86,10 @@ def write_part(table: pa.Table, path: str | os.PathLike) -> str:
         ``path``.
     """
     table = conform(table)
+    if provenance is not None:
+        meta = dict(table.schema.metadata or {})
+        meta[PART_META_KEY] = json.dumps(provenance, sort_keys=True).encode()
+        table = table.replace_schema_metadata(meta)
 
     def write(tmp: str) -> None:
         with open(tmp, "wb") as fh:
@@ -102,6 +113,8 @@ def write_atomic(path: str | os.PathLike, write: Callable[[str], None]) -> str:
     os.close(fd)
     try:
         write(tmp)
+        # mkstemp makes the file 0600; outputs get the mode any new file would get
+        os.chmod(tmp, 0o666 & ~_UMASK)
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):
@@ -109,6 +122,48 @@ def write_atomic(path: str | os.PathLike, write: Callable[[str], None]) -> str:
         raise
     _fsync_dir(directory)
     return path
+
+
+def write_bytes_atomic(path: str | os.PathLike, data: bytes) -> str:
+    """Write ``data`` to ``path`` atomically (fsynced; whole or absent)."""
+
+    def write(tmp: str) -> None:
+        with open(tmp, "wb") as fh:
+            fh.write(data)
+            fh.flush()
+            os.fsync(fh.fileno())
+
+    return write_atomic(path, write)
+
+
+def part_info(path: str | os.PathLike) -> tuple[int, dict | None] | None:
+    """Row count and provenance of a part, or None when it does not read back.
+
+    Only the footer is read: a missing, empty, truncated or otherwise corrupt file gives
+    None, a part written without provenance gives ``(rows, None)``.
+    """
+    try:
+        meta = pq.read_metadata(os.fspath(path))
+    except (OSError, pa.ArrowException):
+        return None
+    kv = meta.metadata or {}
+    raw = kv.get(PART_META_KEY)
+    try:
+        provenance = None if raw is None else json.loads(raw)
+    except ValueError:
+        provenance = None
+    return meta.num_rows, provenance
+
+
+def _read_umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
+#: the process umask, read once at import (reading it means setting it, which is not
+#: safe to do while other threads create files)
+_UMASK = _read_umask()
 
 
 def _fsync_dir(directory: str) -> None:

@@ -3,13 +3,18 @@
 Pure functions only: :func:`plan_parts` lists the work, :func:`run_part` does one
 part on a worker, :func:`build_graph` wires them into a ``dask.bag`` reduction to one
 ShearSums. Parts are named by (input, start), so a re-run finds finished parts and
-sums their stored rows instead of measuring again (resume). The sums of a part are
+sums their stored rows instead of measuring again (resume). A part counts as finished
+only when it reads back with the rows of its range and the token of what it was
+measured from (input fingerprint, range, configuration) in its footer, so a replaced
+input or a corrupt file is measured again, never trusted. The sums of a part are
 always computed from the rows exactly as stored (cast to the catalog schema), so a
 resumed run adds the same numbers as a fresh one.
 """
 
 from __future__ import annotations
 
+import hashlib
+import json
 import os
 from dataclasses import dataclass
 
@@ -19,7 +24,8 @@ import pyarrow as pa
 
 from mcalflow.batch import measure_batch
 from mcalflow.config import MetacalConfig
-from mcalflow.io.catalog import conform, part_name, read_catalog, write_part
+from mcalflow.io.catalog import conform, part_info, part_name, read_catalog, write_part
+from mcalflow.io.fingerprint import fingerprint, token
 from mcalflow.io.inputs import open_input
 from mcalflow.stats.dask import aggregate
 from mcalflow.stats.patches import assign_patches, patches_from_groups
@@ -39,6 +45,9 @@ class Part:
         Destination Parquet part.
     half : str or None
         ``"plus"``/``"minus"`` for members of paired simulations.
+    token : str
+        Identity of what the part is measured from (:func:`part_token`); a stored part
+        with another token is stale.
     """
 
     input: str
@@ -46,10 +55,33 @@ class Part:
     stop: int
     path: str
     half: str | None = None
+    token: str = ""
 
     def is_complete(self) -> bool:
-        """The part exists (parts are written atomically: whole or absent)."""
-        return os.path.exists(self.path)
+        """The part reads back: valid footer, the rows of its range, its own token.
+
+        Parts are written atomically (whole or absent), but a file can still be
+        truncated or replaced behind our back, or come from another version of the
+        input; all of those are measured again.
+        """
+        info = part_info(self.path)
+        if info is None:
+            return False
+        rows, provenance = info
+        return (rows == self.stop - self.start and provenance is not None
+                and provenance.get("token") == self.token)
+
+    def provenance(self) -> dict:
+        """The record written into the part's footer."""
+        return {"input": self.input, "start": self.start, "stop": self.stop,
+                "token": self.token}
+
+
+def part_token(input_fp: dict, start: int, stop: int, config: MetacalConfig) -> str:
+    """Identity of a part: input fingerprint, object range and measurement configuration."""
+    record = json.dumps([token(input_fp), int(start), int(stop), config.to_dict()],
+                        sort_keys=True, default=str)
+    return hashlib.blake2b(record.encode(), digest_size=16).hexdigest()
 
 
 @dataclass(frozen=True, eq=False)
@@ -101,7 +133,13 @@ class SumsSpec:
 
 
 def plan_parts(
-    inputs: list[str], catalog_dir: str, batch_size: int, halves: dict[str, str] | None = None
+    inputs: list[str],
+    catalog_dir: str,
+    batch_size: int,
+    halves: dict[str, str] | None = None,
+    config: MetacalConfig | None = None,
+    fingerprints: dict[str, dict] | None = None,
+    sizes: dict[str, int] | None = None,
 ) -> list[Part]:
     """Split every input into parts of at most ``batch_size`` objects.
 
@@ -115,6 +153,14 @@ def plan_parts(
         Objects per part (and per StampBatch).
     halves : dict, optional
         ``{input: "plus" | "minus"}`` for paired simulations.
+    config : MetacalConfig, optional
+        The measurement configuration (part of each part's token; default
+        ``MetacalConfig()``).
+    fingerprints : dict, optional
+        ``{input: fingerprint}`` (:func:`mcalflow.io.fingerprint.fingerprint`), computed
+        when not given.
+    sizes : dict, optional
+        ``{input: number of objects}``, read from the inputs when not given.
 
     Returns
     -------
@@ -122,14 +168,16 @@ def plan_parts(
     """
     if batch_size < 1:
         raise ValueError(f"batch size must be >= 1 (got {batch_size})")
+    config = config or MetacalConfig()
     parts = []
     for path in inputs:
-        n = len(open_input(path))
+        n = sizes[path] if sizes is not None else len(open_input(path))
+        fp = fingerprints[path] if fingerprints is not None else fingerprint(path)
         for start in range(0, n, batch_size):
-            name = part_name(path, start)
-            parts.append(Part(path, start, min(n, start + batch_size),
-                              os.path.join(catalog_dir, name),
-                              None if halves is None else halves[path]))
+            stop = min(n, start + batch_size)
+            parts.append(Part(path, start, stop, os.path.join(catalog_dir, part_name(path, start)),
+                              None if halves is None else halves[path],
+                              part_token(fp, start, stop, config)))
     names = [p.path for p in parts]
     if len(set(names)) != len(names):
         raise ValueError("two inputs have the same file stem; their catalog parts would clash")
@@ -147,7 +195,7 @@ def run_part(part: Part, config: MetacalConfig, spec: SumsSpec) -> ShearSums:
         return spec.sums(read_catalog([part.path], columns=spec.columns()), part.half)
     batch = open_input(part.input).read_batch(part.start, part.stop)
     table = conform(spec.fill_patches(measure_batch(batch, config)))
-    write_part(table, part.path)
+    write_part(table, part.path, provenance=part.provenance())
     return spec.sums(table, part.half)
 
 

@@ -17,14 +17,16 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from mcalflow.config import TYPES, MetacalConfig
-from mcalflow.io.catalog import read_catalog
+from mcalflow.io.catalog import read_catalog, write_bytes_atomic
+from mcalflow.io.fingerprint import describe_change, fingerprint
 from mcalflow.io.inputs import expand_inputs, open_input
 from mcalflow.measure.flags import flag_counts
 from mcalflow.pipeline.graph import SumsSpec, build_graph, plan_parts
+from mcalflow.pipeline.lock import run_lock
 from mcalflow.stats.bias import paired_mc
-from mcalflow.stats.cuts import parse_cuts
+from mcalflow.stats.cuts import check_cuts
 from mcalflow.stats.estimate import format_table
-from mcalflow.stats.patches import fit_patch_centers
+from mcalflow.stats.patches import fit_patch_centers, sample_positions
 from mcalflow.stats.sums import DEFAULT_CUTS, ShearSums
 
 RUN_JSON = "run.json"
@@ -52,6 +54,8 @@ class RunSpec:
         Read ``sim.json`` and keep the +g / -g halves apart.
     shear : (float, float) or None
         True shear of the plus half (default: from ``sim.json``).
+    overwrite : bool
+        Remove a previous run's outputs in ``out`` and start afresh.
     """
 
     inputs: list[str]
@@ -62,17 +66,54 @@ class RunSpec:
     batch_size: int = 100
     paired: bool = False
     shear: tuple[float, float] | None = None
+    overwrite: bool = False
 
     def __post_init__(self):
-        parse_cuts(list(self.cuts))  # a bad cut fails here, before any work
+        check_cuts(list(self.cuts))  # a bad cut fails here, before any work
         if self.npatch < 2:
             raise ValueError(f"npatch must be >= 2 for jackknife errors (got {self.npatch})")
         if self.batch_size < 1:
             raise ValueError(f"batch_size must be >= 1 (got {self.batch_size})")
 
 
+@dataclass
+class RunPlan:
+    """What a run measures, fixed before any work starts (see :func:`plan_run`).
+
+    Attributes
+    ----------
+    inputs : list of str
+    halves : dict or None
+        ``{input: "plus" | "minus"}`` for paired runs.
+    shear : tuple or None
+        True shear of the plus half, for paired runs.
+    fingerprints : dict
+        ``{input: fingerprint}`` (:mod:`mcalflow.io.fingerprint`).
+    parts : list of Part
+    centers : ndarray or None
+        Sky patch centres, None when patches come from the inputs or object ids.
+    patches : str
+        How jackknife patches are made, in words (printed and kept in summary.json).
+    """
+
+    inputs: list[str]
+    halves: dict[str, str] | None
+    shear: tuple | None
+    fingerprints: dict[str, dict]
+    parts: list
+    centers: np.ndarray | None
+    patches: str
+
+    @property
+    def n_objects(self) -> int:
+        return sum(p.stop - p.start for p in self.parts)
+
+
 def resolve_inputs(spec: RunSpec) -> tuple[list[str], dict[str, str] | None, tuple | None]:
     """Expand and open every input (clear errors before work starts).
+
+    A simulation directory (with ``sim.json``) stands for its member files; a paired
+    design is measured as one (halves kept apart) whether or not ``paired`` was set.
 
     Returns
     -------
@@ -82,30 +123,43 @@ def resolve_inputs(spec: RunSpec) -> tuple[list[str], dict[str, str] | None, tup
     shear : tuple or None
         True shear of the plus half, for paired runs.
     """
-    if spec.paired:
-        if len(spec.inputs) != 1 or not os.path.isdir(spec.inputs[0]):
-            raise ValueError("--paired takes one simulation directory (with sim.json)")
-        from mcalflow.sims.design import SimDescription
-
-        sim_json = os.path.join(spec.inputs[0], "sim.json")
-        if not os.path.exists(sim_json):
-            raise FileNotFoundError(f"paired run: {sim_json} not found")
-        desc = SimDescription.read(sim_json)
-        inputs, halves = [], {}
-        for m in desc.members:
-            path = os.path.join(spec.inputs[0], desc.files.get(m.name, f"{m.name}.fits"))
-            inputs.append(path)
-            halves[path] = "plus" if m.sign > 0 else "minus"
-        if set(halves.values()) != {"plus", "minus"}:
-            raise ValueError(f"{sim_json}: a paired run needs plus and minus members")
-        shear = tuple(spec.shear) if spec.shear is not None else tuple(desc.shear)
-        if not any(shear):
-            raise ValueError("paired run needs a nonzero true shear (--shear g1 g2)")
-    else:
-        inputs, halves, shear = expand_inputs(spec.inputs), None, None
+    inputs, halves, shear = _expand(spec)
     # opening validates: missing file, truncated FITS, no psf ...
     if sum(len(open_input(path)) for path in inputs) == 0:
         raise ValueError(f"no objects in the inputs {inputs}")
+    return inputs, halves, shear
+
+
+def _expand(spec: RunSpec) -> tuple[list[str], dict[str, str] | None, tuple | None]:
+    sim_dirs = [p for p in spec.inputs if os.path.isfile(os.path.join(p, "sim.json"))]
+    if spec.paired and (len(spec.inputs) != 1 or not os.path.isdir(spec.inputs[0])):
+        raise ValueError("--paired takes one simulation directory (with sim.json)")
+    if spec.paired and not sim_dirs:
+        raise FileNotFoundError(f"paired run: {os.path.join(spec.inputs[0], 'sim.json')} "
+                                "not found")
+    if not sim_dirs:
+        return expand_inputs(spec.inputs), None, None
+    if len(spec.inputs) != 1:
+        raise ValueError(f"a simulation directory ({sim_dirs[0]}) is measured on its own; "
+                         "pass it alone, or name its member files instead")
+    from mcalflow.sims.design import SimDescription
+
+    sim_dir = sim_dirs[0]
+    sim_json = os.path.join(sim_dir, "sim.json")
+    desc = SimDescription.read(sim_json)
+    inputs = [os.path.join(sim_dir, desc.files.get(m.name, f"{m.name}.fits"))
+              for m in desc.members]
+    signs = {m.sign for m in desc.members}
+    if len(desc.members) == 1 or signs != {1, -1}:
+        if spec.paired:
+            raise ValueError(f"{sim_json}: a paired run needs plus and minus members "
+                             f"(this simulation has {[m.name for m in desc.members]})")
+        return inputs, None, None
+    halves = {path: ("plus" if m.sign > 0 else "minus")
+              for path, m in zip(inputs, desc.members, strict=True)}
+    shear = tuple(spec.shear) if spec.shear is not None else tuple(desc.shear or (0.0, 0.0))
+    if not any(shear):
+        raise ValueError("paired run needs a nonzero true shear (--shear g1 g2)")
     return inputs, halves, shear
 
 
@@ -114,24 +168,84 @@ def sky_patch_centers(inputs: list[str], npatch: int) -> np.ndarray | None:
 
     Fitted once, before any work, on a deterministic subsample of all positions, so
     the patch of an object never depends on how the survey is partitioned. None when
-    every input has its own patches, or positions are missing.
+    every input has its own patches, or positions are missing, or there are fewer
+    distinct positions than patches (all ``ra = dec = 0``, as GalSim's MEDS writer
+    leaves them, or fewer objects than ``npatch``): objects are then spread over
+    patches by a hash of their id.
     """
-    ra_all, dec_all = [], []
+    return _patch_plan(inputs, npatch)[0]
+
+
+def _patch_plan(inputs: list[str], npatch: int) -> tuple[np.ndarray | None, str]:
+    ra_all, dec_all, n_own = [], [], 0
     for path in inputs:
         ra, dec, has_patch = open_input(path).positions()
         if has_patch:
+            n_own += 1
             continue
         if ra is None or not (np.all(np.isfinite(ra)) and np.all(np.isfinite(dec))):
-            return None
+            return None, f"{npatch} patches by object id (positions missing or not finite)"
         ra_all.append(ra)
         dec_all.append(dec)
     if not ra_all:
-        return None
-    return fit_patch_centers(np.concatenate(ra_all), np.concatenate(dec_all), npatch)
+        return None, f"{npatch} patches from the inputs' patch column"
+    ra, dec = sample_positions(np.concatenate(ra_all), np.concatenate(dec_all))
+    distinct = len(np.unique(np.column_stack([ra, dec]), axis=0))
+    if distinct < npatch:
+        return None, (f"{npatch} patches by object id (only {distinct} distinct sky "
+                      f"position{'s' if distinct != 1 else ''} for {npatch} sky patches)")
+    return fit_patch_centers(ra, dec, npatch), f"{npatch} sky patches (k-means on ra, dec)"
 
 
-def run_survey(spec: RunSpec, client=None, progress: bool = True) -> dict:
+def plan_run(spec: RunSpec) -> RunPlan:
+    """Everything a run needs to know before it starts, checked before any work.
+
+    Opens and validates the inputs, fingerprints them, refuses a run directory that
+    holds another run (another configuration, another version of an input), plans the
+    parts and the jackknife patches, and writes ``run.json``.
+
+    Raises
+    ------
+    ValueError, OSError
+        With a message for the user: bad inputs, a changed input, a different run.
+    """
+    inputs, halves, shear = resolve_inputs(spec)
+    fingerprints = {path: fingerprint(path) for path in inputs}
+    catalog_dir = os.path.join(spec.out, "catalog")
+    if spec.overwrite:
+        clear_run(spec.out)
+    _check_same_run(spec, inputs, fingerprints)
+    os.makedirs(catalog_dir, exist_ok=True)
+    sizes = {path: len(open_input(path)) for path in inputs}
+    parts = plan_parts(inputs, catalog_dir, spec.batch_size, halves, config=spec.config,
+                       fingerprints=fingerprints, sizes=sizes)
+    centers, patches = _patch_plan(inputs, spec.npatch)
+    plan = RunPlan(inputs, halves, shear, fingerprints, parts, centers, patches)
+    _write_run_json(spec, plan)
+    return plan
+
+
+def clear_run(out: str) -> None:
+    """Remove what a previous run wrote in ``out`` (catalog parts, sums, summary, run.json).
+
+    Only mcalflow's own outputs are removed; anything else in the directory is kept.
+    """
+    catalog_dir = os.path.join(out, "catalog")
+    if os.path.isdir(catalog_dir):
+        for name in os.listdir(catalog_dir):
+            if name.endswith(".parquet") or name.endswith(".tmp"):
+                os.remove(os.path.join(catalog_dir, name))
+    for name in (RUN_JSON, "sums.nc", "summary.json", "summary.png"):
+        path = os.path.join(out, name)
+        if os.path.exists(path):
+            os.remove(path)
+
+
+def run_survey(spec: RunSpec, client=None, progress: bool = True,
+               plan: RunPlan | None = None) -> dict:
     """Measure a survey and write catalog, sums and summary.
+
+    Holds the run directory's lock (:func:`mcalflow.pipeline.lock.run_lock`) throughout.
 
     Parameters
     ----------
@@ -141,25 +255,26 @@ def run_survey(spec: RunSpec, client=None, progress: bool = True) -> dict:
         ``dask.config.set(scheduler="sync")``).
     progress : bool
         Show a progress bar.
+    plan : RunPlan, optional
+        From :func:`plan_run` (made under the same lock); planned here when omitted.
 
     Returns
     -------
     dict
         The summary (also written to ``summary.json``).
     """
-    inputs, halves, shear = resolve_inputs(spec)
-    catalog_dir = os.path.join(spec.out, "catalog")
-    os.makedirs(catalog_dir, exist_ok=True)
-    _check_same_run(spec, inputs)
-    parts = plan_parts(inputs, catalog_dir, spec.batch_size, halves)
+    with run_lock(spec.out):
+        return _run_locked(spec, plan or plan_run(spec), client, progress)
+
+
+def _run_locked(spec: RunSpec, plan: RunPlan, client, progress: bool) -> dict:
+    parts = plan.parts
     n_done = sum(p.is_complete() for p in parts)
-    centers = sky_patch_centers(inputs, spec.npatch)
     sums_spec = SumsSpec(cuts=tuple(spec.cuts), npatch=spec.npatch, step=spec.config.step,
-                         centers=centers)
-    _write_run_json(spec, inputs, halves, shear, parts)
-    n_obj = sum(p.stop - p.start for p in parts)
-    print(f"mcalflow run: {len(inputs)} inputs, {n_obj} objects, {len(parts)} parts "
-          f"({n_done} already complete)", flush=True)
+                         centers=plan.centers)
+    n_obj = plan.n_objects
+    print(f"mcalflow run: {len(plan.inputs)} inputs, {n_obj} objects, {len(parts)} parts "
+          f"({n_done} already complete); jackknife: {plan.patches}", flush=True)
 
     t0 = time.perf_counter()
     graph = build_graph(parts, spec.config, sums_spec)
@@ -180,18 +295,19 @@ def run_survey(spec: RunSpec, client=None, progress: bool = True) -> dict:
         else:
             sums = graph.compute()
     elapsed = time.perf_counter() - t0
-    sums.to_netcdf(os.path.join(spec.out, "sums.nc"))
+    write_bytes_atomic(os.path.join(spec.out, "sums.nc"), sums.to_netcdf())
+    shear = plan.shear
     summary = summarize_sums(sums, shear)
     summary.update(
         objects=n_obj, parts=len(parts), resumed_parts=n_done, seconds=elapsed,
         objects_per_second=(n_obj / elapsed) if elapsed > 0 else None,
-        flag_counts=_flag_counts(catalog_dir),
+        flag_counts=_flag_counts(os.path.join(spec.out, "catalog")), patches=plan.patches,
     )
     from mcalflow.pipeline.plots import plot_run
 
     summary["figure"] = plot_run(spec.out, sums, shear, step=spec.config.step)
-    with open(os.path.join(spec.out, "summary.json"), "w") as fh:
-        json.dump(summary, fh, indent=2, default=_json_default)
+    text = json.dumps(summary, indent=2, default=_json_default)
+    write_bytes_atomic(os.path.join(spec.out, "summary.json"), text.encode())
     return summary
 
 
@@ -259,7 +375,7 @@ def summarize_catalog(out: str, cuts, npatch: int | None = None) -> tuple[ShearS
         raise RuntimeError(f"{out}: only {complete} of {total} parts are complete; "
                            "re-run `mcalflow run` to finish before summarising")
     spec = SumsSpec(cuts=tuple(cuts), npatch=npatch or run["npatch"], step=run["config"]["step"])
-    parse_cuts(list(cuts))
+    check_cuts(list(cuts))
     halves = run.get("halves")
     total_sums = None
     for p in run["parts"]:
@@ -274,35 +390,50 @@ def _part_status(out: str, run: dict) -> tuple[int, int]:
     from mcalflow.pipeline.graph import Part
 
     catalog_dir = os.path.join(out, "catalog")
-    parts = [Part(p["input"], p["start"], p["stop"], os.path.join(catalog_dir, p["name"]))
-             for p in run["parts"]]
+    parts = [Part(p["input"], p["start"], p["stop"], os.path.join(catalog_dir, p["name"]),
+                  token=p.get("token", "")) for p in run["parts"]]
     return sum(p.is_complete() for p in parts), len(parts)
 
 
-def _write_run_json(spec: RunSpec, inputs, halves, shear, parts) -> None:
+def _write_run_json(spec: RunSpec, plan: RunPlan) -> None:
     run = {
-        "inputs": inputs, "halves": halves, "shear": list(shear) if shear else None,
+        "inputs": plan.inputs, "halves": plan.halves,
+        "shear": list(plan.shear) if plan.shear else None,
+        "fingerprints": plan.fingerprints,
         "config": spec.config.to_dict(), "cuts": list(spec.cuts), "npatch": spec.npatch,
-        "batch_size": spec.batch_size,
+        "batch_size": spec.batch_size, "patches": plan.patches,
         "parts": [{"input": p.input, "start": p.start, "stop": p.stop,
-                   "name": os.path.basename(p.path)} for p in parts],
+                   "name": os.path.basename(p.path), "token": p.token} for p in plan.parts],
     }
-    with open(os.path.join(spec.out, RUN_JSON), "w") as fh:
-        json.dump(run, fh, indent=2)
+    write_bytes_atomic(os.path.join(spec.out, RUN_JSON), json.dumps(run, indent=2).encode())
 
 
-def _check_same_run(spec: RunSpec, inputs) -> None:
-    """Resuming with another configuration would mix catalogs: refuse clearly."""
+def _check_same_run(spec: RunSpec, inputs, fingerprints: dict[str, dict]) -> None:
+    """Resuming with another configuration or a changed input would mix catalogs: refuse."""
     path = os.path.join(spec.out, RUN_JSON)
     if not os.path.exists(path):
         return
-    old = load_run(spec.out)
+    try:
+        old = load_run(spec.out)
+    except ValueError as err:
+        raise ValueError(f"{path} is not readable ({err}); start afresh with --overwrite "
+                         "or use a new --out directory") from None
+    afresh = "start afresh with --overwrite (replaces the run in it) or use a new --out directory"
     new = {"inputs": inputs, "config": spec.config.to_dict(), "batch_size": spec.batch_size,
            "cuts": list(spec.cuts), "npatch": spec.npatch}
     for key, value in new.items():
         if old.get(key) != value:
             raise ValueError(f"{spec.out} holds a run with a different {key} "
-                             f"({old.get(key)!r} != {value!r}); use a new --out directory")
+                             f"({old.get(key)!r} != {value!r}); {afresh}")
+    old_fps = old.get("fingerprints") or {}
+    for path_in in inputs:
+        before = old_fps.get(path_in)
+        if before != fingerprints[path_in]:
+            what = ("no fingerprint was recorded" if before is None
+                    else describe_change(before, fingerprints[path_in]))
+            raise ValueError(f"input {path_in} changed since the run in {spec.out} began "
+                             f"({what}); its finished parts would mix two versions of the "
+                             f"input: {afresh}")
 
 
 def _flag_counts(catalog_dir: str) -> dict:

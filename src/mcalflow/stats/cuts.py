@@ -32,6 +32,14 @@ from mcalflow.schema import TYPE_QUANTITIES
 
 #: label of the empty cut
 NO_CUT = "all"
+#: longest cut expression accepted: far beyond any real selection, and it bounds the
+#: parser's memory (a 1e6-character expression made ``ast.parse`` raise MemoryError)
+MAX_CUT_LENGTH = 4096
+#: deepest nesting accepted (parentheses, ``~``, unary minus), well below the depth at
+#: which Python's parser and our recursive checks run out of stack
+MAX_CUT_DEPTH = 64
+#: integer-valued column name stems (for :func:`check_cuts` on a list of names)
+_INT_NAMES = ("flags", "id", "patch")
 
 _LOGICAL = {"&": "and", "|": "or", "~": "not"}
 _COMPARE = {
@@ -112,7 +120,10 @@ class Cut:
         if self.tree is None:
             return np.ones(cols.nrows, dtype=bool)
         resolve = _resolver(self.label, mtype, cols.names)
-        out = _evaluate(self.tree.body, lambda name: cols[resolve(name)], self.label)
+        try:
+            out = _evaluate(self.tree.body, lambda name: cols[resolve(name)], self.label)
+        except TypeError as err:  # numpy refuses e.g. unary minus of a boolean
+            raise CutError(f"cut {self.label!r} cannot be evaluated: {err}", self.label) from None
         out = np.asarray(out)
         if out.dtype != np.bool_:
             raise CutError(
@@ -132,9 +143,15 @@ def is_no_cut(expr) -> bool:
 def _parse(expr: str) -> Cut:
     if is_no_cut(expr):
         return Cut(NO_CUT, None, frozenset())
+    if len(expr) > MAX_CUT_LENGTH:
+        raise CutError(f"cut expression of {len(expr)} characters is too long "
+                       f"(at most {MAX_CUT_LENGTH})", expr[:80] + "...")
     src, omap = _rewrite(expr)
     try:
         tree = ast.parse(src, mode="eval")
+    except (RecursionError, MemoryError):
+        raise CutError(f"cut expression is too deeply nested (at most {MAX_CUT_DEPTH} levels)",
+                       expr[:80]) from None
     except SyntaxError as exc:
         col = max((exc.offset or 1) - 1, 0)
         pos = omap[min(col, len(omap) - 1)]
@@ -142,9 +159,22 @@ def _parse(expr: str) -> Cut:
         token = rest[0] if rest else expr.split()[-1]
         where = f"{token!r} (character {pos})" if rest else f"end of expression after {token!r}"
         raise CutError(f"invalid cut {expr!r}: syntax error at {where}", expr, token) from None
+    if _depth(tree.body) > MAX_CUT_DEPTH:
+        raise CutError(f"cut expression is too deeply nested (at most {MAX_CUT_DEPTH} levels)",
+                       expr[:80])
     names: set[str] = set()
     _validate(tree.body, expr, src, omap, names)
     return Cut(expr, tree, frozenset(names))
+
+
+def _depth(node: ast.AST) -> int:
+    """Nesting depth of an expression tree (iterative: no recursion limit to hit)."""
+    deepest, stack = 0, [(node, 1)]
+    while stack:
+        node, d = stack.pop()
+        deepest = max(deepest, d)
+        stack.extend((child, d + 1) for child in ast.iter_child_nodes(node))
+    return deepest
 
 
 def parse_cut(expr: str | Cut | None) -> Cut:
@@ -183,6 +213,42 @@ def parse_cuts(cuts: str | Cut | None | Iterable[str | Cut | None]) -> list[Cut]
         raise CutError(f"duplicate cuts {dupes}", str(dupes[0]), dupes[0])
     if not parsed:
         raise CutError("no cuts given (use 'all' for no cut)", "")
+    return parsed
+
+
+def check_cuts(cuts, columns: Iterable[str] | None = None) -> list[Cut]:
+    """Parse cuts and check that each evaluates to a boolean on a table with ``columns``.
+
+    This is the whole check a cut gets before any work: syntax, whitelist, names
+    against the columns (per-type quantities for every type) and a boolean result
+    (``"s2n"`` alone or ``"-(s2n > 10)"`` are refused), so a bad cut never reaches
+    the workers.
+
+    Parameters
+    ----------
+    cuts : str, Cut or sequence of them
+    columns : iterable of str, optional
+        Column names of the table the cuts will see (default: the catalog schema).
+
+    Returns
+    -------
+    list of Cut
+
+    Raises
+    ------
+    CutError
+    """
+    parsed = parse_cuts(cuts)
+    if columns is None:
+        from mcalflow.schema import catalog_schema
+
+        probe = catalog_schema().empty_table()  # the catalog's own column types
+    else:
+        probe = {name: np.zeros(1, dtype=np.int64 if name.split("_")[0] in _INT_NAMES
+                                else np.float64) for name in columns}
+    for cut in parsed:
+        for t in TYPES:
+            cut.evaluate(probe, t)
     return parsed
 
 

@@ -217,13 +217,25 @@ class ShearSums:
         return int(self._ds["nobj"].isel(cut=0).sel(type="noshear").sum())
 
     # --- io -----------------------------------------------------------------------
-    def to_netcdf(self, path: str | Path) -> None:
-        """Write to a netCDF4 file (h5netcdf engine)."""
+    def to_netcdf(self, path: str | Path | None = None) -> bytes | None:
+        """Write to a netCDF4 file (h5netcdf engine), or return its bytes when no path.
+
+        The bytes let a caller write the file atomically with plain ``write`` calls, so
+        a full disk is an ``OSError`` rather than a crash inside HDF5.
+        """
         ds = self._ds.copy()
         for name in ("cut", "type", "comp", "half", "assoc"):
             if name in ds.coords:
                 ds[name] = ds[name].astype(str)
+        if path is None:
+            import dask
+
+            # in memory, nothing to schedule; under a distributed client xarray would
+            # otherwise ask the scheduler for a write lock named by the BytesIO object
+            with dask.config.set(scheduler="synchronous"):
+                return bytes(ds.to_netcdf(engine="h5netcdf"))
         ds.to_netcdf(path, engine="h5netcdf")
+        return None
 
     @classmethod
     def open(cls, path: str | Path) -> ShearSums:
