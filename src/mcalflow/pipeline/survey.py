@@ -23,6 +23,7 @@ from mcalflow.io.inputs import expand_inputs, open_input
 from mcalflow.measure.flags import flag_counts
 from mcalflow.pipeline.graph import SumsSpec, build_graph, plan_parts
 from mcalflow.pipeline.lock import run_lock
+from mcalflow.pipeline.warmup import warm_kernels
 from mcalflow.stats.bias import paired_mc
 from mcalflow.stats.cuts import check_cuts
 from mcalflow.stats.estimate import format_table
@@ -269,7 +270,8 @@ def run_survey(spec: RunSpec, client=None, progress: bool = True,
 
 def _run_locked(spec: RunSpec, plan: RunPlan, client, progress: bool) -> dict:
     parts = plan.parts
-    n_done = sum(p.is_complete() for p in parts)
+    done = [p.is_complete() for p in parts]
+    n_done = sum(done)
     sums_spec = SumsSpec(cuts=tuple(spec.cuts), npatch=spec.npatch, step=spec.config.step,
                          centers=plan.centers)
     n_obj = plan.n_objects
@@ -278,6 +280,9 @@ def _run_locked(spec: RunSpec, plan: RunPlan, client, progress: bool) -> dict:
 
     t0 = time.perf_counter()
     graph = build_graph(parts, spec.config, sums_spec)
+    todo = [p for p, d in zip(parts, done, strict=True) if not d]
+    if client is not None and todo:  # workers load what the driver compiled, not all compile
+        warm_kernels(todo[0].input, spec.config, todo[0].start, quiet=not progress)
     if client is not None:
         future = client.compute(graph)
         if progress:

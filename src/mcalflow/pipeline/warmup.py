@@ -1,0 +1,64 @@
+"""Compile the numba kernels once, in the driver, before the workers need them.
+
+The kernels are compiled with ``cache=True``: the first process that runs them writes
+the machine code to numba's cache and every later process loads it. Without a warm-up
+every worker of the first run after an install compiles the same kernels at the same
+time, each on its own core, while the progress bar sits at 0%. Measuring two objects of
+the run's own input in the driver compiles exactly the signatures the workers will use
+(same dtypes, same optional arrays) once; the workers then load them.
+"""
+
+from __future__ import annotations
+
+import sys
+import threading
+import time
+
+from mcalflow.batch import measure_batch
+from mcalflow.config import MetacalConfig
+from mcalflow.io.inputs import open_input
+
+#: seconds before the warm-up says what it is doing: a warm cache loads in well under
+#: this, so the message appears only when kernels are really being compiled
+NOTICE_AFTER = 1.0
+
+
+def warm_kernels(path: str, config: MetacalConfig, start: int = 0, quiet: bool = False) -> float:
+    """Measure two objects of input ``path`` in this process, compiling what is missing.
+
+    Parameters
+    ----------
+    path : str
+        An input of the run (its objects have the layout the workers will see).
+    config : MetacalConfig
+        The run's configuration (engine, estimator, kernel select the kernels).
+    start : int
+        First object to use.
+    quiet : bool
+        Say nothing, even when compiling.
+
+    Returns
+    -------
+    float
+        Seconds spent.
+    """
+    t0 = time.perf_counter()
+    done = threading.Event()
+
+    def notice() -> None:
+        if not done.wait(NOTICE_AFTER) and not quiet:
+            print("mcalflow run: compiling numba kernels (first run after an install only; "
+                  "later runs load them from the cache)...", file=sys.stderr, flush=True)
+
+    thread = threading.Thread(target=notice, daemon=True)
+    thread.start()
+    try:
+        source = open_input(path)
+        measure_batch(source.read_batch(start, min(len(source), start + 2)), config)
+    finally:
+        done.set()
+        thread.join()
+    elapsed = time.perf_counter() - t0
+    if elapsed > NOTICE_AFTER and not quiet:
+        print(f"mcalflow run: kernels compiled in {elapsed:.0f} s", file=sys.stderr, flush=True)
+    return elapsed
