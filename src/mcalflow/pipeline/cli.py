@@ -8,10 +8,14 @@ import sys
 import yaml
 
 from mcalflow.config import MetacalConfig
+from mcalflow.pipeline.cluster import add_cluster_arguments
 from mcalflow.stats.sums import DEFAULT_CUTS
 
 #: keys of run.yaml that are not MetacalConfig fields
 RUN_KEYS = ("cuts", "npatch", "batch_size")
+#: what a user can cause (bad inputs, options, cuts, run directories): one error line,
+#: exit code 2, no traceback. RuntimeError covers a locked or unfinished run directory.
+USER_ERRORS = (ValueError, OSError, RuntimeError, yaml.YAMLError)
 
 
 def load_config(path: str | None, overrides: dict) -> tuple[MetacalConfig, dict]:
@@ -51,9 +55,7 @@ def register(sub) -> None:
     p.add_argument("inputs", nargs="+", help="MEDS files, Zarr stores, globs, or a sim directory")
     p.add_argument("--out", required=True, help="output directory")
     p.add_argument("--config", help="run.yaml with metacal and run options")
-    where = p.add_mutually_exclusive_group()
-    where.add_argument("--workers", type=int, default=2, help="LocalCluster workers (default 2)")
-    where.add_argument("--scheduler", help="address of an existing scheduler, tcp://host:port")
+    add_cluster_arguments(p)  # --workers | --scheduler, --dashboard-address, --tls-*
     p.add_argument("--paired", action="store_true", help="paired +g/-g simulation directory")
     p.add_argument("--shear", type=float, nargs=2, metavar=("G1", "G2"),
                    help="true shear of the plus half (default from sim.json)")
@@ -63,6 +65,8 @@ def register(sub) -> None:
     p.add_argument("--engine", choices=("galsim", "fourier"))
     p.add_argument("--seed", type=int)
     p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--overwrite", action="store_true",
+                   help="remove a previous run's catalog, sums and summary in --out first")
     p.set_defaults(func=_run)
 
     s = sub.add_parser("summarize", help="new cuts from a run's catalog, without re-measuring")
@@ -73,10 +77,14 @@ def register(sub) -> None:
 
 
 def _run(args: argparse.Namespace) -> int:
-    from mcalflow.pipeline.cluster import dask_client
-    from mcalflow.pipeline.survey import RunSpec, format_summary, run_survey
+    import contextlib
+
+    from mcalflow.pipeline.cluster import ClusterError, cluster_options, dask_client
+    from mcalflow.pipeline.lock import run_lock
+    from mcalflow.pipeline.survey import RunSpec, format_summary, plan_run, run_survey
     from mcalflow.stats.sums import ShearSums
 
+    hold = contextlib.ExitStack()
     try:
         config, run = load_config(args.config, {
             "cuts": args.cuts, "batch_size": args.batch_size, "npatch": args.npatch,
@@ -84,15 +92,21 @@ def _run(args: argparse.Namespace) -> int:
         })
         spec = RunSpec(inputs=args.inputs, out=args.out, config=config, cuts=tuple(run["cuts"]),
                        npatch=run["npatch"], batch_size=run["batch_size"], paired=args.paired,
-                       shear=tuple(args.shear) if args.shear else None)
-        from mcalflow.pipeline.survey import resolve_inputs
-
-        resolve_inputs(spec)  # every input error before a cluster starts
-    except (ValueError, FileNotFoundError, OSError) as err:
+                       shear=tuple(args.shear) if args.shear else None,
+                       overwrite=args.overwrite)
+        hold.enter_context(run_lock(spec.out))
+        plan = plan_run(spec)  # every input and run-directory error before a cluster starts
+    except USER_ERRORS as err:
+        hold.close()
         print(f"mcalflow run: error: {err}", file=sys.stderr)
         return 2
-    with dask_client(workers=args.workers, scheduler=args.scheduler) as client:
-        summary = run_survey(spec, client=client, progress=not args.no_progress)
+    with hold:
+        try:  # TLS settings and the scheduler checked before anything runs
+            client = hold.enter_context(dask_client(**cluster_options(args)))
+        except ClusterError as err:
+            print(f"mcalflow run: error: {err}", file=sys.stderr)
+            return 2
+        summary = run_survey(spec, client=client, progress=not args.no_progress, plan=plan)
     import os
 
     sums = ShearSums.open(os.path.join(args.out, "sums.nc"))
@@ -111,7 +125,7 @@ def _summarize(args: argparse.Namespace) -> int:
 
     try:
         sums, shear = summarize_catalog(args.out, args.cuts, npatch=args.npatch)
-    except (ValueError, FileNotFoundError, RuntimeError) as err:
+    except USER_ERRORS as err:
         print(f"mcalflow summarize: error: {err}", file=sys.stderr)
         return 2
     print(format_summary(sums, shear))

@@ -1,13 +1,30 @@
-"""Where the graph runs: a LocalCluster by default, or an existing scheduler."""
+"""Where the graph runs: a LocalCluster on loopback by default, or an existing scheduler.
+
+Dask's comms and dashboard have no authentication, so nothing here listens beyond
+127.0.0.1 unless asked: the LocalCluster's scheduler, dashboard, workers and nannies are
+all on loopback, ``--dashboard-address`` opens the dashboard elsewhere (with a warning),
+and a remote scheduler is reached over TLS (``tls://``, certificates from ``--tls-*`` or
+from Dask's ``distributed.comm.tls`` configuration).
+
+``dask`` and ``distributed`` are imported inside the functions that use them: the CLI
+builds its parser (:func:`add_cluster_arguments`) for every sub-command, and importing
+distributed costs ~0.6 s.
+"""
 
 from __future__ import annotations
 
+import argparse
 import contextlib
+import ipaddress
 import logging
+import os
+import re
+import sys
 from collections.abc import Iterator
+from typing import TYPE_CHECKING, Any
 
-import dask
-from distributed import Client, LocalCluster
+if TYPE_CHECKING:
+    from distributed import Client, Security
 
 #: glibc malloc settings for worker processes. Dask's nanny starts workers with
 #: MALLOC_TRIM_THRESHOLD_=65536, so every freed temporary above 64 KiB goes back to the
@@ -17,10 +34,273 @@ from distributed import Client, LocalCluster
 #: (1.30 vs 1.22 ms) for a few hundred MiB more resident memory per worker.
 WORKER_MALLOC_ENV = {"MALLOC_TRIM_THRESHOLD_": 2**28, "MALLOC_MMAP_THRESHOLD_": 2**25}
 
+#: host of every LocalCluster listener (scheduler, workers, nannies, dashboard)
+LOOPBACK_HOST = "127.0.0.1"
+#: dashboard of the LocalCluster: loopback, a free port. Dask's usual ":0" binds every
+#: interface, and anyone who reaches the dashboard sees the task graph, worker logs and
+#: profiles without logging in.
+DEFAULT_DASHBOARD = f"{LOOPBACK_HOST}:0"
+#: seconds to wait for an existing scheduler to answer before giving up. Dask retries a
+#: refused connection until its own timeout (30 s), so a mistyped address looked like a
+#: hang. A running scheduler answers in milliseconds; 5 s still leaves room for a TLS
+#: handshake with a scheduler busy registering thousands of workers at job start. Only
+#: this first check uses it: the Client keeps Dask's timeouts, which also bound how long
+#: it tries to reconnect after a network hiccup during a long run.
+CONNECT_TIMEOUT = 5.0
+
+
+class ClusterError(Exception):
+    """A cluster setting that cannot work; its message is one line, for the CLI."""
+
+
+class ClusterConfigError(ClusterError, ValueError):
+    """Inconsistent or incomplete cluster options (workers, TLS files, addresses)."""
+
+
+class SchedulerUnreachableError(ClusterError, ConnectionError):
+    """No Dask scheduler answered at an address within the connect timeout.
+
+    Parameters
+    ----------
+    address : str
+        The scheduler address tried.
+    reason : str
+        What the connection attempt reported.
+    """
+
+    def __init__(self, address: str, reason: str):
+        super().__init__(f"cannot reach the Dask scheduler at {address} ({reason})")
+        self.address = address
+        self.reason = reason
+
+
+def positive_int(text: str) -> int:
+    """``argparse`` type: an integer >= 1 (a LocalCluster with 0 workers waits forever)."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {value}")
+    return value
+
+
+def _split_host_port(address: str) -> tuple[str, int]:
+    """``HOST:PORT``, ``[IPv6]:PORT`` or ``:PORT`` as (host, port); ValueError otherwise."""
+    host, sep, port = address.rpartition(":")
+    if not sep or not port.isdigit() or not 0 <= int(port) <= 65535:
+        raise ValueError(address)
+    if host.startswith("[") and host.endswith("]"):
+        host = host[1:-1]
+    elif ":" in host:  # an IPv6 address needs brackets, as in Dask
+        raise ValueError(address)
+    return host, int(port)
+
+
+def host_port(text: str) -> str:
+    """``argparse`` type for ``--dashboard-address``: ``HOST:PORT`` (port 0: any free one)."""
+    try:
+        _split_host_port(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"expected HOST:PORT (e.g. 127.0.0.1:8787, [::1]:8787), got {text!r}") from None
+    return text
+
+
+def dashboard_warning(address: str) -> str | None:
+    """The warning for a dashboard reachable from other machines, or None on loopback.
+
+    Parameters
+    ----------
+    address : str
+        Dashboard address, ``HOST:PORT`` (an empty host, ``0.0.0.0`` or ``::`` is every
+        interface, as in Dask).
+
+    Returns
+    -------
+    str or None
+    """
+    host, _ = _split_host_port(address)
+    if host == "localhost":
+        return None
+    try:
+        ip = ipaddress.ip_address(host) if host else None
+    except ValueError:  # a host name: it resolves to some interface of this machine
+        ip = None
+    if ip is not None and ip.is_loopback:
+        return None
+    where = "every interface" if not host or (ip is not None and ip.is_unspecified) else host
+    return (f"mcalflow: warning: the dashboard at {address} answers on {where} "
+            f"without authentication")
+
+
+def add_cluster_arguments(parser: argparse.ArgumentParser) -> None:
+    """Add ``--workers | --scheduler``, ``--dashboard-address`` and ``--tls-*`` to a parser.
+
+    :func:`cluster_options` turns the parsed values into :func:`dask_client` arguments.
+    """
+    where = parser.add_mutually_exclusive_group()
+    where.add_argument("--workers", type=positive_int, default=2, metavar="N",
+                       help="LocalCluster worker processes, one thread each (default 2)")
+    where.add_argument("--scheduler", metavar="ADDRESS",
+                       help="address of an existing scheduler: tcp://host:port, or "
+                            "tls://host:port with certificates (--tls-* or Dask's config)")
+    parser.add_argument("--dashboard-address", metavar="HOST:PORT", type=host_port,
+                        help=f"where the LocalCluster dashboard listens (default "
+                             f"{DEFAULT_DASHBOARD}: loopback, a free port; it has no "
+                             f"authentication)")
+    tls = parser.add_argument_group(
+        "TLS to a tls:// scheduler", "without these, Dask's distributed.comm.tls.* config")
+    tls.add_argument("--tls-ca-file", metavar="CA",
+                     help="CA certificate (PEM) that signed the scheduler's certificate")
+    tls.add_argument("--tls-cert", metavar="CERT", help="client certificate (PEM)")
+    tls.add_argument("--tls-key", metavar="KEY",
+                     help="client private key (PEM), unless it is in the --tls-cert file")
+
+
+def cluster_options(args: argparse.Namespace) -> dict[str, Any]:
+    """:func:`dask_client` keyword arguments from :func:`add_cluster_arguments` values.
+
+    Parameters
+    ----------
+    args : argparse.Namespace
+        With ``workers``, ``scheduler``, ``dashboard_address``, ``tls_ca_file``,
+        ``tls_cert`` and ``tls_key``.
+
+    Returns
+    -------
+    dict
+        ``workers`` and ``dashboard_address`` for a LocalCluster, or ``scheduler`` and
+        ``security`` (None: Dask's configuration) for an existing scheduler.
+
+    Raises
+    ------
+    ClusterConfigError
+        TLS options without a ``tls://`` scheduler, or ``--dashboard-address`` with one
+        (its dashboard is set where it is started).
+    """
+    tls = {"tls_ca_file": args.tls_ca_file, "tls_client_cert": args.tls_cert,
+           "tls_client_key": args.tls_key}
+    given = any(tls.values())
+    if args.scheduler is None:
+        if given:
+            raise ClusterConfigError("--tls-ca-file, --tls-cert and --tls-key are for a "
+                                     "tls:// --scheduler; the LocalCluster is on loopback")
+        return {"workers": args.workers,
+                "dashboard_address": args.dashboard_address or DEFAULT_DASHBOARD}
+    if args.dashboard_address:
+        raise ClusterConfigError("--dashboard-address is for the LocalCluster; an existing "
+                                 "scheduler's dashboard is set where it is started "
+                                 "(dask scheduler --dashboard-address)")
+    security = None
+    if given:
+        if not args.scheduler.lower().startswith("tls://"):
+            raise ClusterConfigError(f"--tls-* options need a tls:// scheduler address, "
+                                     f"got {args.scheduler}")
+        from distributed import Security
+
+        # the command line is the whole TLS configuration: an option not given is not
+        # filled in from Dask's config, so what runs is what was typed
+        security = Security(require_encryption=True, **tls)
+    return {"scheduler": args.scheduler, "security": security}
+
+
+def _check_security(address: str, security: Security) -> None:
+    """Certificates present and loadable for a ``tls://`` address (ClusterConfigError)."""
+    from distributed.comm.addressing import parse_address
+
+    try:
+        scheme = parse_address(address)[0]
+    except ValueError as err:
+        raise ClusterConfigError(f"invalid scheduler address: {err}") from None
+    if scheme != "tls":
+        if security.require_encryption:
+            raise ClusterConfigError(f"TLS is required (require_encryption) but the "
+                                     f"scheduler address {address} is not tls://")
+        return
+    if not (security.tls_ca_file and security.tls_client_cert):
+        raise ClusterConfigError(
+            f"the scheduler {address} needs TLS certificates: give --tls-ca-file and "
+            f"--tls-cert (and --tls-key unless the key is in the certificate file), or set "
+            f"distributed.comm.tls.ca-file and distributed.comm.tls.client.cert in Dask's config")
+    files = (("CA file", security.tls_ca_file), ("certificate", security.tls_client_cert),
+             ("key", security.tls_client_key))
+    for label, value in files:
+        # a value with a newline is PEM text (Security.temporary()), not a path
+        if value and "\n" not in value and not os.path.isfile(value):
+            raise ClusterConfigError(f"TLS {label} not found: {value}")
+    try:
+        security.get_connection_args("client")  # loads them, as the Client will
+    except (OSError, ValueError) as err:  # ssl.SSLError is an OSError
+        paths = ", ".join(v for _, v in files if v and "\n" not in v) or "in memory"
+        raise ClusterConfigError(f"cannot load the TLS certificates ({paths}): {err}") from None
+
+
+def _one_line(err: BaseException) -> str:
+    """An exception and its root cause (e.g. "Connection refused") as one line."""
+    # Dask's comm errors start with the repr of the comm ("in <TLS (closed) local=...>: ")
+    text = re.sub(r"^in <[^>]*>: ", "", str(err)) or type(err).__name__
+    root, seen = err, {id(err)}
+    while (nxt := root.__cause__) is not None and id(nxt) not in seen:
+        root = nxt
+        seen.add(id(nxt))
+    cause = str(root) or type(root).__name__
+    if root is not err and cause not in text:
+        text += f": {cause}"
+    return " ".join(text.split())
+
+
+def _probe_scheduler(address: str, security: Security, timeout: float) -> None:
+    """Connect to a scheduler and ask its identity, or raise SchedulerUnreachableError.
+
+    The round trip matters with TLS 1.3, where a server that rejects the client's
+    certificate says so only after the handshake. ``timeout`` (seconds) bounds the
+    connection and the reply.
+    """
+    import asyncio
+    import ssl
+    from concurrent.futures import ThreadPoolExecutor
+
+    from distributed.comm import connect
+    from distributed.comm.core import FatalCommClosedError
+    from distributed.core import send_recv
+
+    async def attempt() -> None:
+        comm = await connect(address, timeout=timeout, **security.get_connection_args("client"))
+        try:
+            await asyncio.wait_for(send_recv(comm, op="identity"), timeout)
+        finally:
+            await comm.close()
+
+    try:
+        # a thread of its own: the caller may already run an event loop (a notebook)
+        with ThreadPoolExecutor(1) as pool:
+            pool.submit(asyncio.run, attempt()).result()
+    except ValueError as err:  # a malformed address or unknown scheme
+        raise ClusterConfigError(f"invalid scheduler address {address}: {err}") from None
+    except OSError as err:  # refused, timed out, TLS rejected (TimeoutError is an OSError)
+        reason = _one_line(err)
+        chain, seen = err, set()
+        while chain is not None and id(chain) not in seen:
+            # Dask re-raises a certificate refused by the peer (unknown CA) as a
+            # FatalCommClosedError without the SSLError attached
+            if isinstance(chain, ssl.SSLError | FatalCommClosedError):
+                reason += ("; the TLS handshake failed: check the CA file and the client "
+                           "certificate against the scheduler's")
+                break
+            seen.add(id(chain))
+            chain = chain.__cause__ or chain.__context__
+        raise SchedulerUnreachableError(address, reason) from None
+
 
 @contextlib.contextmanager
 def dask_client(
-    workers: int = 2, scheduler: str | None = None, dashboard: str = ":0", quiet: bool = False
+    workers: int = 2,
+    scheduler: str | None = None,
+    dashboard_address: str = DEFAULT_DASHBOARD,
+    quiet: bool = False,
+    security: Security | None = None,
+    connect_timeout: float = CONNECT_TIMEOUT,
 ) -> Iterator[Client]:
     """A distributed Client, printing the dashboard URL.
 
@@ -31,28 +311,61 @@ def dask_client(
         ``scheduler``. One thread per process because the kernels are single-threaded
         numba/FFT code and GalSim is not thread-safe for our use. The workers get
         :data:`WORKER_MALLOC_ENV` (workers of an external scheduler are configured where
-        they are started, see ``deploy/slurm``).
+        they are started, see ``deploy/slurm``). Every listener of the LocalCluster is on
+        :data:`LOOPBACK_HOST`.
     scheduler : str, optional
-        Address of an existing scheduler (``tcp://host:port``).
-    dashboard : str
-        Dashboard address of the LocalCluster (``":0"`` picks a free port).
+        Address of an existing scheduler (``tcp://host:port`` or ``tls://host:port``).
+    dashboard_address : str
+        Dashboard of the LocalCluster, ``HOST:PORT`` (port 0 picks a free one); a host
+        other than loopback prints a warning to stderr. Ignored with ``scheduler``.
     quiet : bool
         Do not print the dashboard line.
+    security : distributed.Security, optional
+        TLS settings for ``scheduler``; default ``Security()``, which reads
+        ``distributed.comm.tls.*`` from Dask's configuration.
+    connect_timeout : float
+        Seconds for ``scheduler`` to answer (:data:`CONNECT_TIMEOUT`).
 
     Yields
     ------
     distributed.Client
+
+    Raises
+    ------
+    ClusterConfigError
+        ``workers`` < 1, a ``tls://`` scheduler without usable certificates, or an
+        invalid address; raised before anything starts.
+    SchedulerUnreachableError
+        Nothing answered at ``scheduler`` within ``connect_timeout`` (refused, no such
+        host, or the TLS handshake was rejected).
     """
+    import dask
+    from distributed import Client, LocalCluster, Security
+
     if scheduler:
-        client = Client(scheduler)
+        security = Security() if security is None else security
+        _check_security(scheduler, security)
+        _probe_scheduler(scheduler, security, connect_timeout)
+        client = Client(scheduler, security=security)
         cluster = None
     else:
+        if workers < 1:
+            raise ClusterConfigError(f"a LocalCluster needs at least one worker, got {workers}")
+        try:
+            warning = dashboard_warning(dashboard_address)
+        except ValueError:
+            raise ClusterConfigError(f"invalid dashboard address {dashboard_address!r}, "
+                                     f"expected HOST:PORT") from None
+        if warning:
+            print(warning, file=sys.stderr, flush=True)
         logging.getLogger("distributed").setLevel(logging.WARNING)
         environ = {**dask.config.get("distributed.nanny.pre-spawn-environ", {}),
                    **WORKER_MALLOC_ENV}
         with dask.config.set({"distributed.nanny.pre-spawn-environ": environ}):
+            # host= puts the scheduler, nannies and workers (and their HTTP servers) on
+            # loopback; the dashboard has its own address
             cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
-                                   dashboard_address=dashboard)
+                                   host=LOOPBACK_HOST, dashboard_address=dashboard_address)
         client = Client(cluster)
     try:
         if not quiet:
