@@ -285,3 +285,21 @@ def test_sim_directory_without_paired_flag(tmp_path):
         summary["mc_selection_corrected"])
     single = _sim_dir(tmp_path / "single", paired=False)
     assert "estimates" in _run([single], tmp_path / "run1")
+
+
+def test_read_only_out_is_one_error_line(tmp_path, capsys):
+    """A read-only mount (needs root to make one here: skipped elsewhere)."""
+    src, mnt = tmp_path / "src", tmp_path / "ro"
+    src.mkdir()
+    mnt.mkdir()
+    ok = subprocess.run(["mount", "--bind", str(src), str(mnt)], capture_output=True)
+    if ok.returncode != 0:
+        pytest.skip(f"cannot bind-mount here: {ok.stderr.decode().strip()}")
+    try:
+        if subprocess.run(["mount", "-o", "remount,bind,ro", str(mnt)]).returncode != 0:
+            pytest.skip("cannot remount read-only here")
+        gal = _write(tmp_path / "gal.fits")
+        assert "Read-only" in _cli_error(["run", gal, "--out", str(mnt / "run")], capsys)
+        assert "not writable" in _cli_error(["run", gal, "--out", str(mnt)], capsys)
+    finally:
+        subprocess.run(["umount", str(mnt)])
