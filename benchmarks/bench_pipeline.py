@@ -28,7 +28,7 @@ from mcalflow.config import MetacalConfig
 from mcalflow.demo import simulate_exponentials
 from mcalflow.io import MEDSFile, MEDSWriter
 from mcalflow.pipeline.cluster import dask_client
-from mcalflow.pipeline.survey import RunSpec, run_survey
+from mcalflow.pipeline import RunSpec, run_survey
 from mcalflow.stamps import StampBatch
 
 
@@ -80,7 +80,7 @@ def main() -> None:
 
                 sampler = MemorySampler()
                 with sampler.sample("run", measure="process", interval=0.5):
-                    summary = run_survey(spec, client=client, progress=False)
+                    summary = run_survey(spec, client=client, progress=False).summary
                 peak = sampler.to_pandas()["run"].max() / workers / 2**20
             rows.append((f"pipeline, LocalCluster({workers})", args.n,
                          summary["objects_per_second"], peak,

@@ -19,7 +19,7 @@ from mcalflow.io import MEDSError, list_parts, read_catalog, write_meds
 from mcalflow.measure import flags as F
 from mcalflow.pipeline.cluster import dask_client
 from mcalflow.pipeline.graph import SumsSpec, plan_parts, run_part
-from mcalflow.pipeline.survey import RunSpec, run_survey, summarize_catalog
+from mcalflow.pipeline import RunSpec, run_survey, summarize_catalog
 from mcalflow.stamps import StampBatch
 from mcalflow.stats.cuts import CutError
 from mcalflow.stats.sums import ShearSums
@@ -50,9 +50,9 @@ def _run(meds_path, out, batch_size=16, client=None, **kw) -> tuple[dict, ShearS
                    cuts=CUTS, npatch=6, batch_size=batch_size, **kw)
     if client is None:
         with dask.config.set(scheduler="synchronous"):
-            summary = run_survey(spec, progress=False)
+            summary = run_survey(spec, progress=False).summary
     else:
-        summary = run_survey(spec, client=client, progress=False)
+        summary = run_survey(spec, client=client, progress=False).summary
     return summary, ShearSums.open(os.path.join(out, "sums.nc"))
 
 
@@ -287,7 +287,7 @@ def test_zarr_store_input_matches_meds(meds_path, tmp_path):
 
 
 def test_run_yaml_errors_are_clear(tmp_path):
-    from mcalflow.pipeline.cli import load_config
+    from mcalflow.pipeline import load_config
 
     bad = tmp_path / "run.yaml"
     bad.write_text("kernel: fitgauss\nkernal: gauss\n")

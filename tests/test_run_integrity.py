@@ -20,7 +20,7 @@ from mcalflow.config import MetacalConfig
 from mcalflow.demo import simulate_exponentials
 from mcalflow.io import list_parts, read_catalog, write_meds
 from mcalflow.pipeline.lock import RunLockedError, run_lock
-from mcalflow.pipeline.survey import RunSpec, run_survey, summarize_catalog
+from mcalflow.pipeline import RunSpec, run_survey, summarize_catalog
 from mcalflow.sims.design import SimDescription, design_members
 from mcalflow.stamps import StampBatch
 from mcalflow.stats.cuts import CutError, check_cuts
@@ -52,7 +52,7 @@ def _spec(inputs, out, **kw) -> RunSpec:
 
 def _run(inputs, out, **kw) -> dict:
     with dask.config.set(scheduler="synchronous"):
-        return run_survey(_spec(inputs, out, **kw), progress=False)
+        return run_survey(_spec(inputs, out, **kw), progress=False).summary
 
 
 def _bits(table):
@@ -201,7 +201,7 @@ def test_failed_write_keeps_the_previous_outputs(tmp_path):
             signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
             resource.setrlimit(resource.RLIMIT_FSIZE, ({limit}, {limit}))
             from mcalflow.config import MetacalConfig
-            from mcalflow.pipeline.survey import RunSpec, run_survey
+            from mcalflow.pipeline import RunSpec, run_survey
             spec = RunSpec(inputs=[{gal!r}], out={str(out)!r}, config=MetacalConfig(seed=3),
                            cuts={CUTS!r}, npatch=4, batch_size={BATCH})
             with dask.config.set(scheduler="synchronous"):

@@ -12,7 +12,7 @@ import dask
 import pytest
 
 from mcalflow.config import MetacalConfig
-from mcalflow.pipeline.survey import RunSpec, run_survey
+from mcalflow.pipeline import RunSpec, run_survey
 from mcalflow.sims.paths import shared_data_dir
 from mcalflow.stats.bias import paired_mc
 from mcalflow.stats.sums import ShearSums

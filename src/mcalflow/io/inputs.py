@@ -41,9 +41,17 @@ class InMemoryStamps:
     def __repr__(self) -> str:
         return f"InMemoryStamps({self._name!r}, n={len(self)})"
 
-    def positions(self):
-        """``(ra, dec, has_patch)`` of every object (None where absent)."""
-        return self.batch.ra, self.batch.dec, self.batch.patch is not None
+    @property
+    def has_patch(self) -> bool:
+        """Whether the batch carries its own patches."""
+        return self.batch.patch is not None
+
+    def positions(self, rows=None):
+        """``(ra, dec, has_patch)`` of objects ``rows`` (default all; None where absent)."""
+        ra, dec = self.batch.ra, self.batch.dec
+        if rows is not None and ra is not None:
+            ra, dec = ra[rows], dec[rows]
+        return ra, dec, self.has_patch
 
     def read_batch(self, start: int, stop: int) -> StampBatch:
         """Objects ``start <= i < stop`` (a copy; the stored batch is never shared)."""

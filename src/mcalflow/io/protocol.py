@@ -29,8 +29,13 @@ class StampSource(Protocol):
         """Objects ``start <= i < stop`` as one validated batch."""
         ...
 
-    def positions(self) -> tuple:
-        """``(ra, dec, has_patch)`` of all objects, without reading pixels."""
+    @property
+    def has_patch(self) -> bool:
+        """Whether the input carries its own jackknife ``patch`` per object."""
+        ...
+
+    def positions(self, rows=None) -> tuple:
+        """``(ra, dec, has_patch)`` of the objects ``rows`` (default all), without pixels."""
         ...
 
 

@@ -115,6 +115,7 @@ class ZarrStamps:
         if missing:
             raise ZarrStoreError(f"{self.path}: Zarr stamp store lacks variable(s) {missing}")
         self._n = int(ds.sizes["obj"])
+        self._has_patch = "patch" in ds.variables
 
     def _open(self) -> xr.Dataset:
         try:
@@ -133,12 +134,19 @@ class ZarrStamps:
     def __repr__(self) -> str:
         return f"ZarrStamps({self.path!r}, n={self._n})"
 
-    def positions(self) -> tuple[np.ndarray | None, np.ndarray | None, bool]:
-        """``(ra, dec, has_patch)`` of every object (None where absent)."""
+    @property
+    def has_patch(self) -> bool:
+        """Whether the store has a ``patch`` variable."""
+        return self._has_patch
+
+    def positions(self, rows=None) -> tuple[np.ndarray | None, np.ndarray | None, bool]:
+        """``(ra, dec, has_patch)`` of objects ``rows`` (default all; None where absent)."""
         ds = self._open()
         if "ra" not in ds.variables or "dec" not in ds.variables:
-            return None, None, "patch" in ds.variables
-        return ds["ra"].values, ds["dec"].values, "patch" in ds.variables
+            return None, None, self._has_patch
+        if rows is not None:
+            ds = ds.isel(obj=np.asarray(rows, dtype=np.int64))
+        return ds["ra"].values, ds["dec"].values, self._has_patch
 
     def read_batch(self, start: int, stop: int) -> StampBatch:
         """Objects ``start <= i < stop`` as a validated StampBatch."""

@@ -4,49 +4,15 @@ from __future__ import annotations
 
 import argparse
 import sys
+import time
 
 import yaml
 
-from mcalflow.config import MetacalConfig
 from mcalflow.pipeline.cluster import add_cluster_arguments
-from mcalflow.stats.sums import DEFAULT_CUTS
 
-#: keys of run.yaml that are not MetacalConfig fields
-RUN_KEYS = ("cuts", "npatch", "batch_size")
 #: what a user can cause (bad inputs, options, cuts, run directories): one error line,
 #: exit code 2, no traceback. RuntimeError covers a locked or unfinished run directory.
 USER_ERRORS = (ValueError, OSError, RuntimeError, yaml.YAMLError)
-
-
-def load_config(path: str | None, overrides: dict) -> tuple[MetacalConfig, dict]:
-    """MetacalConfig and run options from a YAML file plus command-line overrides.
-
-    Parameters
-    ----------
-    path : str or None
-        ``run.yaml`` with any of: engine, kernel, estimator, step, fixnoise, seed,
-        types, symmetrize_mask, max_mfrac, wmom_fwhm, cuts (list), npatch, batch_size.
-    overrides : dict
-        Values given on the command line (None entries are ignored).
-
-    Returns
-    -------
-    MetacalConfig, dict
-    """
-    data = {}
-    if path:
-        with open(path) as fh:
-            data = yaml.safe_load(fh) or {}
-        if not isinstance(data, dict):
-            raise ValueError(f"{path}: expected a mapping of options")
-    data.update({k: v for k, v in overrides.items() if v is not None})
-    run = {"cuts": list(DEFAULT_CUTS), "npatch": 100, "batch_size": 100}
-    for key in RUN_KEYS:
-        if key in data:
-            run[key] = data.pop(key)
-    if isinstance(run["cuts"], str):
-        run["cuts"] = [run["cuts"]]
-    return MetacalConfig.from_dict(data), run
 
 
 def register(sub) -> None:
@@ -67,12 +33,15 @@ def register(sub) -> None:
     p.add_argument("--no-progress", action="store_true")
     p.add_argument("--overwrite", action="store_true",
                    help="remove a previous run's catalog, sums and summary in --out first")
+    p.add_argument("--dry-run", action="store_true",
+                   help="print the plan (inputs, objects, parts, tasks, estimated time) only")
     p.set_defaults(func=_run)
 
     s = sub.add_parser("summarize", help="new cuts from a run's catalog, without re-measuring")
     s.add_argument("out", help="run directory")
     s.add_argument("--cut", action="append", dest="cuts", required=True)
     s.add_argument("--npatch", type=int)
+    add_cluster_arguments(s)
     s.set_defaults(func=_summarize)
 
 
@@ -81,8 +50,10 @@ def _run(args: argparse.Namespace) -> int:
 
     from mcalflow.pipeline.cluster import ClusterError, cluster_options, dask_client
     from mcalflow.pipeline.lock import run_lock
-    from mcalflow.pipeline.survey import RunSpec, format_summary, plan_run, run_survey
-    from mcalflow.stats.sums import ShearSums
+    from mcalflow.pipeline.plan import plan_run
+    from mcalflow.pipeline.report import format_summary
+    from mcalflow.pipeline.run import run_survey
+    from mcalflow.pipeline.spec import RunSpec, load_config
 
     hold = contextlib.ExitStack()
     try:
@@ -94,6 +65,8 @@ def _run(args: argparse.Namespace) -> int:
                        npatch=run["npatch"], batch_size=run["batch_size"], paired=args.paired,
                        shear=tuple(args.shear) if args.shear else None,
                        overwrite=args.overwrite)
+        if args.dry_run:
+            return _dry_run(spec, args)
         hold.enter_context(run_lock(spec.out))
         plan = plan_run(spec)  # every input and run-directory error before a cluster starts
     except USER_ERRORS as err:
@@ -106,12 +79,9 @@ def _run(args: argparse.Namespace) -> int:
         except ClusterError as err:
             print(f"mcalflow run: error: {err}", file=sys.stderr)
             return 2
-        summary = run_survey(spec, client=client, progress=not args.no_progress, plan=plan)
-    import os
-
-    sums = ShearSums.open(os.path.join(args.out, "sums.nc"))
-    shear = tuple(summary["true_shear"]) if "true_shear" in summary else None
-    print(format_summary(sums, shear))
+        result = run_survey(spec, client=client, progress=not args.no_progress, plan=plan)
+    summary = result.summary
+    print(format_summary(result.sums, plan.shear))
     rate = summary.get("objects_per_second") or 0.0
     fc = summary["flag_counts"]
     print(f"{summary['objects']} objects ({fc['flagged']} with object flags, "
@@ -120,13 +90,56 @@ def _run(args: argparse.Namespace) -> int:
     return 0
 
 
+def _dry_run(spec, args: argparse.Namespace) -> int:
+    """Print the plan and a time estimate; write nothing, start no cluster."""
+    from mcalflow.pipeline.graph import partition_size
+    from mcalflow.pipeline.plan import plan_run
+    from mcalflow.pipeline.warmup import measure_rate
+
+    t0 = time.perf_counter()
+    plan = plan_run(spec, dry_run=True)
+    seconds = time.perf_counter() - t0
+    first = plan.inputs[0]
+    rate = measure_rate(first.path, spec.config, source=first.source)
+    workers = args.workers if args.scheduler is None else None
+    print(f"inputs   {len(plan.inputs)}\nobjects  {plan.n_objects}\nparts    {plan.n_parts} "
+          f"(batch size {spec.batch_size})\ntasks    {len(plan.tasks)} measuring tasks "
+          f"(up to {partition_size(plan.n_parts)} parts each)\npatches  {plan.patches}\n"
+          f"planned  in {seconds:.2f} s")
+    per_core = f"{rate:.0f} objects/s on one core of this machine"
+    if workers:
+        hours = plan.n_objects / (rate * workers) / 3600
+        print(f"estimate {hours:.3g} h on {workers} workers at {per_core}")
+    else:
+        hours = plan.n_objects / rate / 3600
+        print(f"estimate {hours:.3g} core-hours at {per_core} (divide by the workers)")
+    return 0
+
+
 def _summarize(args: argparse.Namespace) -> int:
-    from mcalflow.pipeline.survey import format_summary, summarize_catalog
+    from mcalflow.pipeline.cluster import ClusterError, cluster_options, dask_client
+    from mcalflow.pipeline.report import format_summary
+    from mcalflow.pipeline.run import summarize_catalog
+    from mcalflow.pipeline.spec import load_run
+    from mcalflow.stats.cuts import check_cuts
 
     try:
-        sums, shear = summarize_catalog(args.out, args.cuts, npatch=args.npatch)
+        check_cuts(args.cuts)
+        n_rows = sum(load_run(args.out)["sizes"].values())
+        options = cluster_options(args)
     except USER_ERRORS as err:
         print(f"mcalflow summarize: error: {err}", file=sys.stderr)
         return 2
+    try:
+        with dask_client(**options, quiet=True) as client:
+            t0 = time.perf_counter()
+            sums, shear = summarize_catalog(args.out, args.cuts, npatch=args.npatch,
+                                            client=client)
+            seconds = time.perf_counter() - t0
+    except (ClusterError, *USER_ERRORS) as err:
+        print(f"mcalflow summarize: error: {err}", file=sys.stderr)
+        return 2
     print(format_summary(sums, shear))
+    print(f"summarized {n_rows} objects of {args.out} in {seconds:.1f} s "
+          f"({n_rows / max(seconds, 1e-9):.0f} objects/s)")
     return 0

@@ -1,22 +1,30 @@
 """The Dask graph: object ranges -> StampBatch -> measure_batch -> Parquet part -> sums.
 
-Pure functions only: :func:`plan_parts` lists the work, :func:`run_part` does one
-part on a worker, :func:`build_graph` wires them into a ``dask.bag`` reduction to one
-ShearSums. Parts are named by (input, start), so a re-run finds finished parts and
-sums their stored rows instead of measuring again (resume). A part counts as finished
-only when it reads back with the rows of its range and the token of what it was
-measured from (input fingerprint, range, configuration) in its footer, so a replaced
-input or a corrupt file is measured again, never trusted. The sums of a part are
-always computed from the rows exactly as stored (cast to the catalog schema), so a
-resumed run adds the same numbers as a fresh one.
+Pure functions only. The planner describes each input once (:class:`InputPlan`) and
+cuts the survey into at most :data:`MAX_TASKS` tasks (:func:`plan_tasks`), each a
+contiguous run of parts; nothing on the driver is per part or per object. A worker
+expands its task into parts (:func:`task_parts`), measures each (:func:`run_part`), writes
+it and returns the sums; :func:`build_graph` wires the tasks into a ``dask.bag``
+reduction to one :class:`Totals`.
+
+Parts are named by (input, start), so a re-run finds finished parts and sums their
+stored rows instead of measuring again (resume). A part counts as finished only when it
+reads back with the rows of its range and the token of what it was measured from (input
+fingerprint, range, configuration) in its footer, so a replaced input or a corrupt file
+is measured again, never trusted. The sums of a part are always computed from the rows
+exactly as stored (cast to the catalog schema), so a resumed run adds the same numbers
+as a fresh one. Tasks depend only on the plan, never on the workers, so the reduction
+adds in the same order on any cluster.
 """
 
 from __future__ import annotations
 
 import hashlib
 import json
+import operator
 import os
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from functools import partial, reduce
 
 import dask.bag as db
 import numpy as np
@@ -27,9 +35,15 @@ from mcalflow.config import MetacalConfig
 from mcalflow.io.catalog import conform, part_info, part_name, read_catalog, write_part
 from mcalflow.io.fingerprint import fingerprint, token
 from mcalflow.io.inputs import open_input
-from mcalflow.stats.dask import aggregate
+from mcalflow.io.protocol import StampSource
 from mcalflow.stats.patches import assign_patches, patches_from_groups
+from mcalflow.stats.report import REPORT_COLUMNS, RunReport
 from mcalflow.stats.sums import ShearSums, required_columns
+
+#: most tasks in one graph: a scheduler holds a few thousand tasks with ease, while one
+#: task per part would be 2e6 tasks for 1e9 objects at 500 per part. Below this many
+#: parts every task is one part.
+MAX_TASKS = 4096
 
 
 @dataclass(frozen=True)
@@ -39,7 +53,7 @@ class Part:
     Attributes
     ----------
     input : str
-        Input path (MEDS file or Zarr store).
+        Input path (MEDS file or Zarr store) or name.
     start, stop : int
     path : str
         Destination Parquet part.
@@ -48,6 +62,9 @@ class Part:
     token : str
         Identity of what the part is measured from (:func:`part_token`); a stored part
         with another token is stale.
+    source : StampSource or None
+        The input opened (and validated) by the planner; workers read from it without
+        opening and validating the file again. None: opened from ``input`` when needed.
     """
 
     input: str
@@ -56,6 +73,7 @@ class Part:
     path: str
     half: str | None = None
     token: str = ""
+    source: StampSource | None = field(default=None, compare=False, repr=False)
 
     def is_complete(self) -> bool:
         """The part reads back: valid footer, the rows of its range, its own token.
@@ -77,11 +95,158 @@ class Part:
                 "token": self.token}
 
 
-def part_token(input_fp: dict, start: int, stop: int, config: MetacalConfig) -> str:
-    """Identity of a part: input fingerprint, object range and measurement configuration."""
-    record = json.dumps([token(input_fp), int(start), int(stop), config.to_dict()],
-                        sort_keys=True, default=str)
+def part_token(input_fp: dict, start: int, stop: int, config: MetacalConfig | str) -> str:
+    """Identity of a part: input fingerprint, object range and measurement configuration.
+
+    ``config`` may be given as its :func:`config_key`.
+    """
+    key = config if isinstance(config, str) else config_key(config)
+    record = json.dumps([token(input_fp), int(start), int(stop), key])
     return hashlib.blake2b(record.encode(), digest_size=16).hexdigest()
+
+
+def config_key(config: MetacalConfig) -> str:
+    """A short hash of a measurement configuration."""
+    record = json.dumps(config.to_dict(), sort_keys=True, default=str)
+    return hashlib.blake2b(record.encode(), digest_size=16).hexdigest()
+
+
+@dataclass(frozen=True)
+class InputPlan:
+    """One input of a run, as the planner saw it (no per-object state).
+
+    Attributes
+    ----------
+    path : str
+        Input path (or name of an in-memory source).
+    n : int
+        Number of objects.
+    fingerprint : dict
+        :func:`mcalflow.io.fingerprint.fingerprint` of the input when planned.
+    half : str or None
+        ``"plus"``/``"minus"`` for members of paired simulations.
+    source : StampSource or None
+        The opened (validated) reader; workers read from it without validating the
+        file again. None: opened from ``path`` when needed.
+    """
+
+    path: str
+    n: int
+    fingerprint: dict
+    half: str | None = None
+    source: StampSource | None = field(default=None, compare=False, repr=False)
+
+    def open(self) -> StampSource:
+        """The reader of this input."""
+        return self.source if self.source is not None else open_input(self.path)
+
+
+@dataclass(frozen=True)
+class Layout:
+    """How an input's objects become catalog parts.
+
+    Attributes
+    ----------
+    catalog_dir : str
+    batch_size : int
+        Objects per part; parts start at multiples of it.
+    config_key : str
+        :func:`config_key` of the measurement configuration (part of every token).
+    """
+
+    catalog_dir: str
+    batch_size: int
+    config_key: str
+
+    def parts(self, inp: InputPlan, start: int = 0, stop: int | None = None) -> list[Part]:
+        """The parts of input ``inp`` from object ``start`` (a multiple of the batch
+        size) to ``stop`` (default: the end)."""
+        stop = inp.n if stop is None else stop
+        bs = self.batch_size
+        return [Part(inp.path, s, min(inp.n, s + bs),
+                     os.path.join(self.catalog_dir, part_name(inp.path, s)), inp.half,
+                     part_token(inp.fingerprint, s, min(inp.n, s + bs), self.config_key),
+                     inp.source)
+                for s in range(start, stop, bs)]
+
+
+@dataclass(frozen=True)
+class Task:
+    """A contiguous run of parts: ``(input, start, stop)`` object ranges, in order."""
+
+    segments: tuple[tuple[InputPlan, int, int], ...]
+
+
+def plan_tasks(inputs: list[InputPlan], batch_size: int,
+               max_tasks: int = MAX_TASKS) -> list[Task]:
+    """Cut the parts of all inputs into at most ``max_tasks`` tasks of equal part counts.
+
+    O(inputs + tasks): parts are never listed. The grouping depends only on the inputs,
+    the batch size and ``max_tasks``.
+    """
+    if batch_size < 1:
+        raise ValueError(f"batch size must be >= 1 (got {batch_size})")
+    counts = [-(-inp.n // batch_size) for inp in inputs]
+    per_task = partition_size(sum(counts), max_tasks)
+    tasks, current, room = [], [], per_task
+    for inp, count in zip(inputs, counts, strict=True):
+        first = 0
+        while first < count:
+            take = min(room, count - first)
+            current.append((inp, first * batch_size, min(inp.n, (first + take) * batch_size)))
+            first += take
+            room -= take
+            if room == 0:
+                tasks.append(Task(tuple(current)))
+                current, room = [], per_task
+    if current:
+        tasks.append(Task(tuple(current)))
+    return tasks
+
+
+def partition_size(n_parts: int, max_tasks: int = MAX_TASKS) -> int:
+    """Parts per task: one while there are at most ``max_tasks`` parts, then more."""
+    return max(1, -(-n_parts // max_tasks))
+
+
+def task_parts(task: Task, layout: Layout) -> list[Part]:
+    """The parts of a task, in order."""
+    return [p for inp, start, stop in task.segments for p in layout.parts(inp, start, stop)]
+
+
+def plan_parts(
+    inputs: list[str],
+    catalog_dir: str,
+    batch_size: int,
+    halves: dict[str, str] | None = None,
+    config: MetacalConfig | None = None,
+) -> list[Part]:
+    """Every part of ``inputs`` (a convenience for small runs and tests).
+
+    Parameters
+    ----------
+    inputs : list of str
+        Input paths.
+    catalog_dir : str
+        Directory of the Parquet parts.
+    batch_size : int
+        Objects per part.
+    halves : dict, optional
+        ``{input: "plus" | "minus"}`` for paired simulations.
+    config : MetacalConfig, optional
+        The measurement configuration (part of each part's token; default
+        ``MetacalConfig()``).
+    """
+    if batch_size < 1:
+        raise ValueError(f"batch size must be >= 1 (got {batch_size})")
+    layout = Layout(catalog_dir, batch_size, config_key(config or MetacalConfig()))
+    parts = []
+    for path in inputs:
+        source = open_input(path)
+        inp = InputPlan(path, len(source), fingerprint(path),
+                        None if halves is None else halves[path], source)
+        parts.extend(layout.parts(inp))
+    return parts
 
 
 @dataclass(frozen=True, eq=False)
@@ -122,8 +287,8 @@ class SumsSpec:
         return table.set_column(index, table.schema.field("patch"), pa.array(patch))
 
     def columns(self) -> list[str]:
-        """Catalog columns :meth:`sums` reads."""
-        return required_columns(list(self.cuts), patch="patch")
+        """Catalog columns :meth:`totals` reads."""
+        return sorted(set(required_columns(list(self.cuts), patch="patch")) | set(REPORT_COLUMNS))
 
     def sums(self, table, half: str | None) -> ShearSums:
         """ShearSums of one measured table; patches are ``patch mod npatch``."""
@@ -131,60 +296,30 @@ class SumsSpec:
         return ShearSums.from_table(table, cuts=list(self.cuts), patch=patch, step=self.step,
                                     half=half, npatch=self.npatch)
 
+    def totals(self, table, half: str | None, resumed: bool = False) -> Totals:
+        """Shear sums and report counts of one measured (or, ``resumed``, stored) part."""
+        report = RunReport.from_table(table, self.step, self.npatch, resumed=resumed)
+        return Totals(self.sums(table, half), report)
 
-def plan_parts(
-    inputs: list[str],
-    catalog_dir: str,
-    batch_size: int,
-    halves: dict[str, str] | None = None,
-    config: MetacalConfig | None = None,
-    fingerprints: dict[str, dict] | None = None,
-    sizes: dict[str, int] | None = None,
-) -> list[Part]:
-    """Split every input into parts of at most ``batch_size`` objects.
-
-    Parameters
-    ----------
-    inputs : list of str
-        Input paths (already expanded and validated).
-    catalog_dir : str
-        Directory of the Parquet parts.
-    batch_size : int
-        Objects per part (and per StampBatch).
-    halves : dict, optional
-        ``{input: "plus" | "minus"}`` for paired simulations.
-    config : MetacalConfig, optional
-        The measurement configuration (part of each part's token; default
-        ``MetacalConfig()``).
-    fingerprints : dict, optional
-        ``{input: fingerprint}`` (:func:`mcalflow.io.fingerprint.fingerprint`), computed
-        when not given.
-    sizes : dict, optional
-        ``{input: number of objects}``, read from the inputs when not given.
-
-    Returns
-    -------
-    list of Part
-    """
-    if batch_size < 1:
-        raise ValueError(f"batch size must be >= 1 (got {batch_size})")
-    config = config or MetacalConfig()
-    parts = []
-    for path in inputs:
-        n = sizes[path] if sizes is not None else len(open_input(path))
-        fp = fingerprints[path] if fingerprints is not None else fingerprint(path)
-        for start in range(0, n, batch_size):
-            stop = min(n, start + batch_size)
-            parts.append(Part(path, start, stop, os.path.join(catalog_dir, part_name(path, start)),
-                              None if halves is None else halves[path],
-                              part_token(fp, start, stop, config)))
-    names = [p.path for p in parts]
-    if len(set(names)) != len(names):
-        raise ValueError("two inputs have the same file stem; their catalog parts would clash")
-    return parts
+    def missing(self, half: str | None) -> Totals:
+        """Zero sums for a part that is not there, counted as missing."""
+        sums = ShearSums.empty(list(self.cuts), step=self.step, half=half is not None,
+                               npatch=self.npatch)
+        return Totals(sums, RunReport.empty(self.npatch, missing=1))
 
 
-def run_part(part: Part, config: MetacalConfig, spec: SumsSpec) -> ShearSums:
+@dataclass(frozen=True, eq=False)
+class Totals:
+    """Everything a run reduces: the shear sums and the report counts (merge with ``+``)."""
+
+    sums: ShearSums
+    report: RunReport
+
+    def __add__(self, other: Totals) -> Totals:
+        return Totals(self.sums + other.sums, self.report + other.report)
+
+
+def run_part(part: Part, config: MetacalConfig, spec: SumsSpec) -> Totals:
     """Measure one part, or sum its stored rows when it is complete already.
 
     Sums come from the conformed table, the rows exactly as written, so they do not
@@ -192,18 +327,50 @@ def run_part(part: Part, config: MetacalConfig, spec: SumsSpec) -> ShearSums:
     there is no second file per part to keep in step with it).
     """
     if part.is_complete():
-        return spec.sums(read_catalog([part.path], columns=spec.columns()), part.half)
-    batch = open_input(part.input).read_batch(part.start, part.stop)
+        return sum_part(part, spec, resumed=True)
+    source = part.source if part.source is not None else open_input(part.input)
+    batch = source.read_batch(part.start, part.stop)
     table = conform(spec.fill_patches(measure_batch(batch, config)))
     write_part(table, part.path, provenance=part.provenance())
-    return spec.sums(table, part.half)
+    return spec.totals(table, part.half)
 
 
-def build_graph(parts: list[Part], config: MetacalConfig, spec: SumsSpec, split_every: int = 8):
-    """The lazy reduction of all parts to one ShearSums (a dask Item)."""
-    bag = db.from_sequence(parts, npartitions=max(1, len(parts)))
-    # partitions hold ShearSums already, so both steps add them (in partition order,
-    # which keeps the reduction deterministic for a given partitioning)
-    return bag.map(run_part, config=config, spec=spec).reduction(
-        aggregate, aggregate, split_every=split_every
-    )
+def sum_part(part: Part, spec: SumsSpec, resumed: bool = False) -> Totals:
+    """Totals of a stored part, reading only the columns ``spec`` needs."""
+    table = read_catalog([part.path], columns=spec.columns())
+    return spec.totals(table, part.half, resumed=resumed)
+
+
+def run_task(task: Task, layout: Layout, config: MetacalConfig | None,
+             spec: SumsSpec) -> Totals:
+    """One task: its parts in order, measured (or with ``config=None`` only summed, a
+    part that is not complete counting as missing), added left to right."""
+    totals = None
+    for part in task_parts(task, layout):
+        if config is not None:
+            t = run_part(part, config, spec)
+        elif part.is_complete():
+            t = sum_part(part, spec)
+        else:
+            t = spec.missing(part.half)
+        totals = t if totals is None else totals + t
+    return totals
+
+
+def _run_tasks(tasks, layout: Layout, config: MetacalConfig | None, spec: SumsSpec) -> Totals:
+    return reduce(operator.add, (run_task(t, layout, config, spec) for t in tasks))
+
+
+def _add(items) -> Totals:
+    return reduce(operator.add, items)
+
+
+def build_graph(tasks: list[Task], layout: Layout, config: MetacalConfig | None,
+                spec: SumsSpec, split_every: int = 8):
+    """The lazy reduction of all tasks to one :class:`Totals` (a dask Item).
+
+    One bag partition per task; ``config=None`` only sums stored parts (``summarize``).
+    """
+    bag = db.from_sequence(tasks, partition_size=1)
+    return bag.reduction(partial(_run_tasks, layout=layout, config=config, spec=spec), _add,
+                         split_every=split_every)

@@ -1,8 +1,9 @@
 """The run's figure: what a person looks at after `mcalflow run` (``DIR/summary.png``).
 
-Three panels from the catalog and the reduced sums: the noshear S/N distribution,
-the per-object response R11/R22, and the calibrated shear per cut with jackknife
-errors (m and c per cut for paired simulations).
+Three panels from the reduced sums only (never catalog rows): the noshear S/N
+distribution, the per-object response R11/R22 (histograms of the run's
+:class:`~mcalflow.stats.report.RunReport`), and the calibrated shear per cut with
+jackknife errors (m and c per cut for paired simulations).
 """
 
 from __future__ import annotations
@@ -16,50 +17,39 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from mcalflow.io.catalog import read_catalog  # noqa: E402
 from mcalflow.stats.bias import paired_mc  # noqa: E402
+from mcalflow.stats.report import RunReport  # noqa: E402
 from mcalflow.stats.sums import ShearSums  # noqa: E402
 
-PLOT_COLUMNS = ["flags_noshear", "s2n_noshear", "e1_1p", "e1_1m", "e2_2p", "e2_2m"]
 
-
-def plot_run(out: str, sums: ShearSums, shear=None, step: float = 0.01) -> str:
+def plot_run(out: str, sums: ShearSums, report: RunReport, shear=None) -> str:
     """Write ``out/summary.png`` and return its path.
 
     Parameters
     ----------
     out : str
-        Run directory (its ``catalog/`` is read for the distributions).
+        Run directory.
     sums : ShearSums
         Reduced sums of the run.
+    report : RunReport
+        Reduced counts and histograms of the run.
     shear : (float, float), optional
         True shear of the plus half for paired runs.
-    step : float
-        Metacal step (per-object R = (e+ - e-) / (2 step)).
     """
-    cat = read_catalog(os.path.join(out, "catalog"), columns=PLOT_COLUMNS)
-    col = {c: cat.column(c).to_numpy() for c in PLOT_COLUMNS}
-    ok = (col["flags_noshear"] == 0) & np.isfinite(col["s2n_noshear"])
     fig, axes = plt.subplots(1, 3, figsize=(15, 4.2), width_ratios=(1, 1, 1.2))
 
-    s2n = col["s2n_noshear"][ok & (col["s2n_noshear"] > 0)]
-    if len(s2n):
-        bins = np.logspace(np.log10(max(s2n.min(), 0.5)), np.log10(s2n.max() * 1.01), 40)
-        axes[0].hist(s2n, bins=bins, histtype="step", lw=1.5)
+    edges, counts = report.histogram("s2n")
+    if counts.any():
+        axes[0].stairs(counts, edges, lw=1.5)
         axes[0].set_xscale("log")
+    total = int(report.dataset["nobj"])
     axes[0].set(xlabel="S/N (noshear)", ylabel="objects",
-                title=f"{ok.sum()} of {len(ok)} measured on noshear")
+                title=f"{report.count('s2n')} of {total} measured on noshear")
 
-    r11 = (col["e1_1p"] - col["e1_1m"]) / (2 * step)
-    r22 = (col["e2_2p"] - col["e2_2m"]) / (2 * step)
-    fin = np.isfinite(r11) & np.isfinite(r22)
-    if fin.any():
-        lo, hi = np.percentile(np.concatenate([r11[fin], r22[fin]]), [1, 99])
-        bins = np.linspace(lo, hi, 50)
-        axes[1].hist(r11[fin], bins=bins, histtype="step", lw=1.5,
-                     label=f"R11, mean {r11[fin].mean():.3f}")
-        axes[1].hist(r22[fin], bins=bins, histtype="step", lw=1.5,
-                     label=f"R22, mean {r22[fin].mean():.3f}")
+    if report.count("R11"):
+        for q in ("R11", "R22"):
+            edges, counts = report.histogram(q)
+            axes[1].stairs(counts, edges, lw=1.5, label=f"{q}, mean {report.mean(q):.3f}")
         axes[1].legend()
     axes[1].set(xlabel="per-object response", ylabel="objects", title="shear response")
 

@@ -23,7 +23,8 @@ from mcalflow.io.inputs import open_input
 NOTICE_AFTER = 1.0
 
 
-def warm_kernels(path: str, config: MetacalConfig, start: int = 0, quiet: bool = False) -> float:
+def warm_kernels(path: str, config: MetacalConfig, start: int = 0, quiet: bool = False,
+                 source=None) -> float:
     """Measure two objects of input ``path`` in this process, compiling what is missing.
 
     Parameters
@@ -36,6 +37,8 @@ def warm_kernels(path: str, config: MetacalConfig, start: int = 0, quiet: bool =
         First object to use.
     quiet : bool
         Say nothing, even when compiling.
+    source : StampSource, optional
+        ``path`` already opened.
 
     Returns
     -------
@@ -53,7 +56,7 @@ def warm_kernels(path: str, config: MetacalConfig, start: int = 0, quiet: bool =
     thread = threading.Thread(target=notice, daemon=True)
     thread.start()
     try:
-        source = open_input(path)
+        source = source if source is not None else open_input(path)
         measure_batch(source.read_batch(start, min(len(source), start + 2)), config)
     finally:
         done.set()
@@ -62,3 +65,18 @@ def warm_kernels(path: str, config: MetacalConfig, start: int = 0, quiet: bool =
     if elapsed > NOTICE_AFTER and not quiet:
         print(f"mcalflow run: kernels compiled in {elapsed:.0f} s", file=sys.stderr, flush=True)
     return elapsed
+
+
+def measure_rate(path: str, config: MetacalConfig, start: int = 0, n: int = 50,
+                 source=None) -> float:
+    """Objects per second per core: ``n`` objects of input ``path`` measured here, warm.
+
+    Used by ``mcalflow run --dry-run`` to estimate the run time; the kernels are warmed
+    first so compilation is not counted.
+    """
+    source = source if source is not None else open_input(path)
+    warm_kernels(path, config, start, source=source)
+    batch = source.read_batch(start, min(len(source), start + n))
+    t0 = time.perf_counter()
+    measure_batch(batch, config)
+    return len(batch) / (time.perf_counter() - t0)

@@ -1,0 +1,138 @@
+"""Survey scale: a driver that reads no rows, a bounded graph, distributed summarize."""
+
+from __future__ import annotations
+
+import os
+
+import dask
+import numpy as np
+import pyarrow.dataset
+import pyarrow.parquet
+import pytest
+
+import mcalflow.io.catalog
+from mcalflow.cli import main
+from mcalflow.config import MetacalConfig
+from mcalflow.demo import simulate_exponentials
+from mcalflow.io import list_parts, read_catalog, write_meds
+from mcalflow.pipeline import RunSpec, plan_run, run_survey, summarize_catalog
+from mcalflow.pipeline.cluster import dask_client
+from mcalflow.pipeline.graph import InputPlan, Layout, SumsSpec, plan_tasks, task_parts
+from mcalflow.stamps import StampBatch
+from mcalflow.stats.sums import ShearSums
+
+N = 40
+CUTS = ("flags == 0", "s2n > 10 & flags == 0")
+
+
+@pytest.fixture(scope="module")
+def meds_path(tmp_path_factory) -> str:
+    good = simulate_exponentials(N, (0.02, 0.0), noise=5.0, seed=4, ring=False)
+    image = good.image.copy()
+    image[3] = np.nan  # one flagged object, so flag counts are not all zero
+    batch = StampBatch.from_arrays(image, good.weight, good.psf, ids=good.ids,
+                                   patch=np.arange(N) % 5)
+    path = str(tmp_path_factory.mktemp("meds") / "scale.fits")
+    write_meds(path, batch)
+    return path
+
+
+def _spec(path, out, **kw) -> RunSpec:
+    return RunSpec(inputs=[path], out=str(out), config=MetacalConfig(seed=3), cuts=CUTS,
+                   npatch=5, batch_size=kw.pop("batch_size", 8), **kw)
+
+
+def _sync(spec, **kw):
+    with dask.config.set(scheduler="synchronous"):
+        return run_survey(spec, progress=False, **kw)
+
+
+def _bits(out):
+    t = read_catalog(os.path.join(out, "catalog")).sort_by("id")
+    return {n: t.column(n).to_numpy().view(np.int64).tobytes() for n in t.column_names}
+
+
+def test_plan_tasks_cover_every_part_once_in_order():
+    rng = np.random.default_rng(1)
+    inputs = [InputPlan(f"in{i}.fits", int(n), {"size": 0, "mtime_ns": 0, "hash": str(i)})
+              for i, n in enumerate(rng.integers(1, 60, 30))]
+    layout = Layout("cat", 7, "key")
+    every = [p for inp in inputs for p in layout.parts(inp)]
+    for max_tasks in (1, 3, 17, 10_000):
+        tasks = plan_tasks(inputs, 7, max_tasks)
+        assert len(tasks) <= max_tasks
+        got = [p for t in tasks for p in task_parts(t, layout)]
+        assert [(p.input, p.start, p.stop, p.token) for p in got] == \
+            [(p.input, p.start, p.stop, p.token) for p in every]
+        sizes = [len(task_parts(t, layout)) for t in tasks]
+        assert all(s == sizes[0] for s in sizes[:-1]) and sizes[-1] <= sizes[0]
+
+
+def test_bounded_graph_equals_the_per_part_graph(meds_path, tmp_path):
+    per_part = _sync(_spec(meds_path, tmp_path / "a"))
+    spec = _spec(meds_path, tmp_path / "b")
+    plan = plan_run(spec, max_tasks=2)
+    assert len(plan.tasks) == 2 and plan.n_parts == 5
+    bounded = _sync(spec, plan=plan)
+    assert _bits(tmp_path / "a") == _bits(tmp_path / "b")
+    for name, var in per_part.sums.dataset.data_vars.items():
+        np.testing.assert_allclose(var.values, bounded.sums.dataset[name].values, rtol=1e-12,
+                                   atol=1e-12, err_msg=name)
+    assert per_part.summary["flag_counts"] == bounded.summary["flag_counts"]
+    assert bounded.summary["parts"] == 5
+
+
+def test_run_returns_the_sums_it_wrote(meds_path, tmp_path):
+    result = _sync(_spec(meds_path, tmp_path / "r"))
+    assert result.sums == ShearSums.open(tmp_path / "r" / "sums.nc")
+    assert result.summary["flag_counts"]["total"] == N
+    assert result.summary["flag_counts"]["BAD_IMAGE"] == 1
+    assert result.report.dataset["patch_count"].values.tolist() == [N // 5] * 5
+
+
+def test_distributed_summarize_equals_a_sequential_sum(meds_path, tmp_path):
+    out = tmp_path / "run"
+    _sync(_spec(meds_path, out))
+    cuts = ["s2n > 20 & flags == 0", "T_ratio > 1.2 & flags == 0"]
+    # the reference: every part read here and added in order, as summarize used to do
+    spec = SumsSpec(cuts=tuple(cuts), npatch=5, step=0.01)
+    ref = None
+    for p in list_parts(out / "catalog"):
+        s = spec.sums(read_catalog([p], columns=spec.columns()), None)
+        ref = s if ref is None else ref + s
+    with dask_client(workers=2, quiet=True) as client:
+        got, _ = summarize_catalog(str(out), cuts, client=client)
+    for name, var in ref.dataset.data_vars.items():
+        np.testing.assert_allclose(var.values, got.dataset[name].values, rtol=1e-12,
+                                   atol=1e-12, err_msg=name)
+
+
+def test_driver_reads_no_catalog_rows(meds_path, tmp_path, monkeypatch):
+    """The summary, flag counts and figure come from sums: with every row reader broken
+    in the driver process (workers are other processes), the run and summarize work."""
+    def refuse(*args, **kwargs):
+        raise AssertionError("the driver read catalog rows")
+
+    with dask_client(workers=1, quiet=True) as client:
+        for module, name in ((mcalflow.io.catalog, "read_catalog"),
+                             (pyarrow.parquet, "read_table"), (pyarrow.parquet, "ParquetFile"),
+                             (pyarrow.parquet, "read_metadata"), (pyarrow.dataset, "dataset")):
+            monkeypatch.setattr(module, name, refuse)
+        import mcalflow.pipeline.graph as graph
+
+        monkeypatch.setattr(graph, "read_catalog", refuse)
+        result = run_survey(_spec(meds_path, tmp_path / "run"), client=client, progress=False)
+        again = run_survey(_spec(meds_path, tmp_path / "run"), client=client, progress=False)
+        sums, _ = summarize_catalog(str(tmp_path / "run"), ["s2n > 5"], client=client)
+    assert result.summary["flag_counts"]["total"] == N
+    assert os.path.getsize(result.summary["figure"]) > 10_000
+    assert again.summary["resumed_parts"] == result.summary["parts"] == 5
+    assert sums.cuts == ["s2n > 5"]
+
+
+def test_dry_run_plans_without_writing(meds_path, tmp_path, capsys):
+    out = tmp_path / "dry"
+    assert main(["run", meds_path, "--out", str(out), "--dry-run", "--batch-size", "8"]) == 0
+    text = capsys.readouterr().out
+    assert f"objects  {N}" in text and "parts    5" in text and "estimate" in text
+    assert not out.exists()
