@@ -6,6 +6,8 @@ import glob
 import os
 from collections.abc import Iterable
 
+import numpy as np
+
 from mcalflow.io.errors import InputError
 from mcalflow.io.meds import MEDSFile
 from mcalflow.io.protocol import StampSource, check_range
@@ -40,6 +42,18 @@ class InMemoryStamps:
 
     def __repr__(self) -> str:
         return f"InMemoryStamps({self._name!r}, n={len(self)})"
+
+    def fingerprint(self) -> dict:
+        """Content fingerprint (a hash of every array), as for files."""
+        import hashlib
+
+        h = hashlib.blake2b(digest_size=16)
+        for name in self.batch.__dataclass_fields__:
+            value = getattr(self.batch, name)
+            if value is not None:
+                h.update(name.encode())
+                h.update(np.ascontiguousarray(value).tobytes())
+        return {"size": len(self), "mtime_ns": 0, "hash": h.hexdigest()}
 
     @property
     def has_patch(self) -> bool:

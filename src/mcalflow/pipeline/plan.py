@@ -86,7 +86,13 @@ def resolve_inputs(spec: RunSpec) -> tuple[list[str], dict[str, str] | None, tup
     return _expand(spec)
 
 
-def _expand(spec: RunSpec) -> tuple[list[str], dict[str, str] | None, tuple | None]:
+def _expand(spec: RunSpec) -> tuple[list, dict[str, str] | None, tuple | None]:
+    opened = [x for x in spec.inputs if not isinstance(x, str | os.PathLike)]
+    if opened:  # readers built in Python (in-memory batches, synthetic sources)
+        if len(opened) != len(spec.inputs) or spec.paired:
+            raise ValueError("opened inputs (StampSource objects) cannot be mixed with paths "
+                             "or --paired")
+        return list(opened), None, None
     sim_dirs = [p for p in spec.inputs if os.path.isfile(os.path.join(p, "sim.json"))]
     if spec.paired and (len(spec.inputs) != 1 or not os.path.isdir(spec.inputs[0])):
         raise ValueError("--paired takes one simulation directory (with sim.json)")
@@ -174,11 +180,17 @@ def plan_run(spec: RunSpec, dry_run: bool = False, max_tasks: int = MAX_TASKS) -
     ValueError, OSError
         With a message for the user: bad inputs, a changed input, a different run.
     """
-    paths, halves, shear = resolve_inputs(spec)
-    sources = {path: open_input(path) for path in paths}  # opening validates
+    items, halves, shear = resolve_inputs(spec)
+    sources = {}
+    for item in items:  # opening validates
+        src = open_input(item)
+        sources[item if isinstance(item, str) else src.name] = src
+    paths = list(sources)
+    if len(paths) != len(items):
+        raise ValueError(f"two inputs have the same name: {sorted(paths)}")
     if sum(len(src) for src in sources.values()) == 0:
         raise ValueError(f"no objects in the inputs {paths}")
-    inputs = [InputPlan(path, len(src), fingerprint(path),
+    inputs = [InputPlan(path, len(src), _fingerprint(path, src),
                         None if halves is None else halves[path], src)
               for path, src in sources.items()]
     if spec.overwrite and not dry_run:
@@ -195,6 +207,13 @@ def plan_run(spec: RunSpec, dry_run: bool = False, max_tasks: int = MAX_TASKS) -
     if not dry_run:
         write_run_json(spec, plan)
     return plan
+
+
+def _fingerprint(path: str, source) -> dict:
+    """A file's or store's fingerprint, or the one an opened reader gives of itself."""
+    if hasattr(source, "fingerprint"):
+        return source.fingerprint()
+    return fingerprint(path)
 
 
 def clear_run(out: str) -> None:

@@ -1,0 +1,238 @@
+"""Survey scale: planning cost and driver memory against N, and throughput at 1e4-1e6.
+
+Two tables, each row measured in a fresh subprocess (so peak RSS is that of one
+driver doing one thing):
+
+    python benchmarks/bench_scale.py plan [--max 1e9]
+    python benchmarks/bench_scale.py throughput [--max 1e6] [--results FILE]
+
+``plan``: ``plan_run`` (open, validate and fingerprint every input, cut tasks, patches,
+write run.json) for 1e6 ... 1e9 objects as inputs of 50 000 objects: a synthetic input
+type (no pixels, the planner alone) up to 1e9, and real MEDS files (small stamps; the
+driver opens and validates every file) up to 1e7. Prints seconds and peak RSS.
+
+``throughput``: ``mcalflow run``'s pipeline on LocalCluster(2) at 1e4, 1e5, 1e6 objects
+(the inputs are symbolic links to one tiled MEDS file of 1e4 objects, so disk stays
+small; ids repeat across links, which the pipeline does not mind) against the engine
+alone (``measure_batch`` in this process, one core) in the same run: objects/s,
+efficiency = rate / (2 x engine rate), driver peak RSS, tasks. Each finished row is
+appended to ``--results`` so an interrupted run resumes where it stopped.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+
+import numpy as np
+
+PER_INPUT = 50_000
+HERE = os.path.dirname(os.path.abspath(__file__))
+
+
+class SyntheticStamps:
+    """An input of ``n`` objects with no pixels: enough for the planner (len, name,
+    patches, fingerprint); ``read_batch`` is never called by a plan."""
+
+    def __init__(self, name: str, n: int):
+        self._name, self._n = name, n
+
+    @property
+    def name(self) -> str:
+        return self._name
+
+    def __len__(self) -> int:
+        return self._n
+
+    @property
+    def has_patch(self) -> bool:
+        return True
+
+    def positions(self, rows=None):
+        return None, None, True
+
+    def fingerprint(self) -> dict:
+        return {"size": self._n, "mtime_ns": 0, "hash": self._name}
+
+    def read_batch(self, start, stop):  # pragma: no cover - planning only
+        raise NotImplementedError
+
+
+def write_header_meds(path: str, n: int, box: int = 8) -> None:
+    """A valid MEDS file of ``n`` tiny zero stamps (the object_data is real)."""
+    import fitsio
+
+    from mcalflow.io import meds_layout as L
+
+    od = np.zeros(n, dtype=L.object_data_dtype(1))
+    od["id"] = np.arange(n)
+    od["box_size"] = box
+    od["ncutout"] = 1
+    od["start_row"][:, 0] = np.arange(n) * box * box
+    od["psf_start_row"][:, 0] = np.arange(n) * box * box
+    for name in ("psf_box_size", "psf_row_size", "psf_col_size"):
+        od[name][:, 0] = box
+    for name in ("cutout_row", "cutout_col", "psf_cutout_row", "psf_cutout_col"):
+        od[name][:, 0] = (box - 1) / 2
+    od["dudcol"][:, 0] = od["dvdrow"][:, 0] = 0.263
+    pix = np.zeros(n * box * box, dtype="f4")
+    with fitsio.FITS(path, "rw", clobber=True) as f:
+        f.write(od, extname=L.OBJECT_DATA)
+        for ext in (L.IMAGE, L.WEIGHT, L.PSF):
+            f.write(pix, extname=ext)
+
+
+def _plan_child(kind: str, n_inputs: int, work: str) -> dict:
+    """Run in a subprocess: plan ``n_inputs`` inputs, report time and peak RSS."""
+    import resource
+
+    from mcalflow.config import MetacalConfig
+    from mcalflow.pipeline import RunSpec, plan_run
+
+    if kind == "synthetic":
+        inputs = [SyntheticStamps(f"synth{i:05d}", PER_INPUT) for i in range(n_inputs)]
+    else:
+        src = os.path.join(work, "meds")
+        inputs = [os.path.join(src, f"in{i:05d}.fits") for i in range(n_inputs)]
+    out = tempfile.mkdtemp(dir=work, prefix="plan-")
+    spec = RunSpec(inputs=inputs, out=out, config=MetacalConfig(), batch_size=500)
+    t0 = time.perf_counter()
+    plan = plan_run(spec)
+    seconds = time.perf_counter() - t0
+    rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # KiB -> MiB
+    return {"kind": kind, "objects": plan.n_objects, "inputs": n_inputs, "parts": plan.n_parts,
+            "tasks": len(plan.tasks), "seconds": seconds, "peak_rss_mb": rss,
+            "run_json_kb": os.path.getsize(os.path.join(out, "run.json")) / 1024}
+
+
+def plan_table(max_n: float, work: str) -> None:
+    os.makedirs(os.path.join(work, "meds"), exist_ok=True)
+    rows = []
+    sizes = [int(10**k) for k in range(6, 10) if 10**k <= max_n]
+    for kind in ("synthetic", "meds"):
+        for n in sizes:
+            n_inputs = n // PER_INPUT
+            if kind == "meds":
+                if n > 1e7:
+                    continue
+                for i in range(n_inputs):
+                    path = os.path.join(work, "meds", f"in{i:05d}.fits")
+                    if not os.path.exists(path):
+                        write_header_meds(path, PER_INPUT)
+            code = f"import sys, json; sys.path.insert(0, {HERE!r}); import bench_scale as b; " \
+                   f"print(json.dumps(b._plan_child({kind!r}, {n_inputs}, {work!r})))"
+            out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                                 check=True).stdout
+            rows.append(json.loads(out.strip().splitlines()[-1]))
+            print(_fmt_plan(rows[-1]), flush=True)
+
+
+def _fmt_plan(r: dict) -> str:
+    return (f"{r['kind']:>10} {r['objects']:>12.0e} objects {r['inputs']:>6} inputs "
+            f"{r['parts']:>9} parts {r['tasks']:>5} tasks  plan {r['seconds']:8.2f} s  "
+            f"peak RSS {r['peak_rss_mb']:7.0f} MB  run.json {r['run_json_kb']:8.0f} kB")
+
+
+def _throughput_child(n_links: int, work: str) -> dict:
+    """Run in a subprocess: the pipeline on LocalCluster(2) over ``n_links`` inputs."""
+    import resource
+
+    from mcalflow.config import MetacalConfig
+    from mcalflow.pipeline import RunSpec, plan_run, run_survey
+    from mcalflow.pipeline.cluster import dask_client
+
+    inputs = [os.path.join(work, "links", f"in{i:04d}.fits") for i in range(n_links)]
+    out = tempfile.mkdtemp(dir=work, prefix="run-")
+    spec = RunSpec(inputs=inputs, out=out, config=MetacalConfig(seed=2), batch_size=500)
+    with dask_client(workers=2, quiet=True) as client:
+        t0 = time.perf_counter()
+        plan = plan_run(spec)
+        result = run_survey(spec, client=client, progress=False, plan=plan)
+        seconds = time.perf_counter() - t0
+    rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    return {"objects": plan.n_objects, "tasks": len(plan.tasks), "seconds": seconds,
+            "rate": plan.n_objects / seconds, "peak_rss_mb": rss,
+            "flagged": result.summary["flag_counts"]["flagged"]}
+
+
+def engine_rate(path: str, n: int = 1000, batch: int = 500, repeats: int = 3) -> float:
+    """Objects/s of ``measure_batch`` in this process on one core (best of ``repeats``)."""
+    from mcalflow.batch import measure_batch
+    from mcalflow.config import MetacalConfig
+    from mcalflow.io import MEDSFile
+
+    src, cfg = MEDSFile(path), MetacalConfig(seed=2)
+    batches = [src.read_batch(s, min(n, s + batch)) for s in range(0, n, batch)]
+    measure_batch(batches[0], cfg)  # compile / load kernels
+    best = np.inf
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        for b in batches:
+            measure_batch(b, cfg)
+        best = min(best, time.perf_counter() - t0)
+    return n / best
+
+
+def throughput_table(max_n: float, work: str, results: str) -> None:
+    sys.path.insert(0, HERE)
+    from bench_pipeline import make_meds
+
+    base = os.path.join(work, "base.fits")
+    if not os.path.exists(base):
+        make_meds(base, 10_000)
+    links = os.path.join(work, "links")
+    os.makedirs(links, exist_ok=True)
+    done = {}
+    if os.path.exists(results):
+        with open(results) as fh:
+            done = {r["objects"]: r for r in map(json.loads, fh)}
+    for n in (int(10**k) for k in range(4, 7) if 10**k <= max_n):
+        if n in done:
+            print(_fmt_tp(done[n]) + "  (from " + results + ")", flush=True)
+            continue
+        n_links = n // 10_000
+        for i in range(n_links):
+            link = os.path.join(links, f"in{i:04d}.fits")
+            if not os.path.exists(link):
+                os.symlink(base, link)
+        single = engine_rate(base)
+        code = f"import sys, json; sys.path.insert(0, {HERE!r}); import bench_scale as b; " \
+               f"print(json.dumps(b._throughput_child({n_links}, {work!r})))"
+        out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                             check=True).stdout
+        row = json.loads(out.strip().splitlines()[-1])
+        row.update(engine_rate=single, efficiency=row["rate"] / (2 * single))
+        with open(results, "a") as fh:
+            fh.write(json.dumps(row) + "\n")
+        print(_fmt_tp(row), flush=True)
+
+
+def _fmt_tp(r: dict) -> str:
+    return (f"{r['objects']:>9.0e} objects {r['tasks']:>5} tasks  {r['seconds']:8.1f} s  "
+            f"{r['rate']:7.0f} obj/s  engine alone {r['engine_rate']:6.0f} obj/s/core  "
+            f"efficiency {r['efficiency']:.2f}  driver peak RSS {r['peak_rss_mb']:6.0f} MB")
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("what", choices=("plan", "throughput"))
+    p.add_argument("--max", type=float, default=None, help="largest N (default 1e9 / 1e6)")
+    p.add_argument("--work", default=os.path.join(tempfile.gettempdir(), "mcalflow-scale"),
+                   help="scratch directory (kept between runs: files are reused)")
+    p.add_argument("--results", default=None, help="throughput rows (JSON lines) to resume")
+    args = p.parse_args()
+    os.makedirs(args.work, exist_ok=True)
+    if args.what == "plan":
+        plan_table(args.max or 1e9, args.work)
+    else:
+        throughput_table(args.max or 1e6, args.work,
+                         args.results or os.path.join(args.work, "throughput.jsonl"))
+
+
+if __name__ == "__main__":
+    main()
