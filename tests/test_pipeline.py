@@ -17,9 +17,9 @@ from mcalflow.config import MetacalConfig
 from mcalflow.demo import simulate_exponentials
 from mcalflow.io import MEDSError, list_parts, read_catalog, write_meds
 from mcalflow.measure import flags as F
+from mcalflow.pipeline import RunSpec, run_survey, summarize_catalog
 from mcalflow.pipeline.cluster import dask_client
 from mcalflow.pipeline.graph import SumsSpec, plan_parts, run_part
-from mcalflow.pipeline import RunSpec, run_survey, summarize_catalog
 from mcalflow.stamps import StampBatch
 from mcalflow.stats.cuts import CutError
 from mcalflow.stats.sums import ShearSums

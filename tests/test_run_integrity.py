@@ -19,8 +19,8 @@ from mcalflow.cli import main
 from mcalflow.config import MetacalConfig
 from mcalflow.demo import simulate_exponentials
 from mcalflow.io import list_parts, read_catalog, write_meds
-from mcalflow.pipeline.lock import RunLockedError, run_lock
 from mcalflow.pipeline import RunSpec, run_survey, summarize_catalog
+from mcalflow.pipeline.lock import RunLockedError, run_lock
 from mcalflow.sims.design import SimDescription, design_members
 from mcalflow.stamps import StampBatch
 from mcalflow.stats.cuts import CutError, check_cuts

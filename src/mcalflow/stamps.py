@@ -3,9 +3,9 @@
 Batches, not single stamps, travel through Dask so engines and estimators vectorise
 over objects. A StampBatch is validated once on construction: structural problems
 (shapes, dtypes) raise :class:`StampError`; per-object problems (NaN pixels, zero
-weights, a bad PSF, a centre outside the stamp) are recorded in ``input_flags`` so the
-object still gets its (flagged) catalog row. ``strict=True`` turns those into errors
-that name the bad objects.
+weights, a bad PSF, a centre outside the stamp, a singular Jacobian) are recorded in
+``input_flags`` so the object still gets its (flagged) catalog row. ``strict=True``
+turns those into errors that name the bad objects.
 """
 
 from __future__ import annotations
@@ -17,6 +17,13 @@ import numpy as np
 from mcalflow.measure import flags as F
 
 DEFAULT_PIXEL_SCALE = 0.263  # arcsec / pixel (DECam)
+#: smallest stamp side the engines handle (readers pad smaller stamps to it)
+MIN_STAMP = 4
+#: |det J| below this fraction of ``sum(J**2) / 2`` is singular: 1 for a square pixel, and
+#: 1e-6 means one pixel axis a million times shorter than the other
+SINGULAR_JACOBIAN = 1e-6
+#: pixel scales ``sqrt|det J|`` (arcsec) beyond any instrument, whatever the angle unit: garbage
+PIXEL_SCALE_RANGE = (1e-8, 1e8)
 
 
 def pixel_jacobian(scale: float = DEFAULT_PIXEL_SCALE) -> np.ndarray:
@@ -26,6 +33,29 @@ def pixel_jacobian(scale: float = DEFAULT_PIXEL_SCALE) -> np.ndarray:
     ``[[0, scale], [scale, 0]]`` (ngmix ``DiagonalJacobian``, GalSim ``PixelScale``).
     """
     return np.array([[0.0, scale], [scale, 0.0]])
+
+
+def bad_jacobians(jacobian: np.ndarray) -> np.ndarray:
+    """Which of the ``(..., 2, 2)`` Jacobians are non-finite, singular or of absurd scale.
+
+    Parameters
+    ----------
+    jacobian : ndarray (..., 2, 2)
+        MEDS-order Jacobians.
+
+    Returns
+    -------
+    ndarray of bool, shape ``jacobian.shape[:-2]``
+    """
+    j = np.asarray(jacobian, dtype=np.float64)
+    with np.errstate(all="ignore"):  # garbage values overflow; they are what we look for
+        det = j[..., 0, 0] * j[..., 1, 1] - j[..., 0, 1] * j[..., 1, 0]
+        norm2 = 0.5 * np.sum(j * j, axis=(-2, -1))
+        lo, hi = PIXEL_SCALE_RANGE
+        ok = np.all(np.isfinite(j), axis=(-2, -1)) & np.isfinite(det) & np.isfinite(norm2)
+        ok &= np.abs(det) > SINGULAR_JACOBIAN * norm2
+        ok &= (np.abs(det) >= lo * lo) & (np.abs(det) <= hi * hi)
+    return ~ok
 
 
 class StampError(ValueError):
@@ -103,6 +133,7 @@ class StampBatch:
         ra=None,
         dec=None,
         patch=None,
+        flags=None,
         strict: bool = False,
     ) -> StampBatch:
         """Validate and stack arrays into a StampBatch.
@@ -110,15 +141,20 @@ class StampBatch:
         Parameters
         ----------
         image, weight : array_like (N, ny, nx)
-            Images and inverse-variance weight maps.
+            Images and inverse-variance weight maps. Non-finite pixels with weight flag
+            the object ``BAD_IMAGE`` (the pixels are kept as given); non-finite or
+            negative weights become 0 (``BAD_WEIGHT``).
         psf : array_like (N, py, px) or (py, px)
             PSF images; a single 2-D PSF is broadcast to all objects. Each is
             normalised to unit sum (objects with a non-positive sum are flagged).
         jacobian : array_like (N, 2, 2) or (2, 2), optional
             ``[[dudrow, dudcol], [dvdrow, dvdcol]]`` in arcsec/pixel; default a
             0.263"/pixel scale, :func:`pixel_jacobian` (u along columns, v along rows).
+            Non-finite, singular or absurd ones (:func:`bad_jacobians`) are flagged
+            ``BAD_GEOMETRY`` and replaced by :func:`pixel_jacobian`.
         row0, col0, psf_row0, psf_col0 : array_like (N,), optional
-            Centres in zero-based pixels; default ``(n - 1) / 2``.
+            Centres in zero-based pixels; default ``(n - 1) / 2``. Centres outside the
+            stamp are flagged ``CEN_OUTSIDE``; non-finite ones also become the centre.
         bmask : array_like (N, ny, nx) of int, optional
             Non-zero marks bad pixels.
         ids : array_like (N,) of int, optional
@@ -129,6 +165,9 @@ class StampBatch:
             Sky position in degrees.
         patch : array_like (N,) of int, optional
             Jackknife patch or group index.
+        flags : array_like (N,) of int, optional
+            Bits the caller already found (a reader's ``BAD_GEOMETRY`` for stamps it
+            could not read), OR-ed into ``input_flags``.
         strict : bool
             Raise on per-object problems instead of flagging them.
 
@@ -157,7 +196,7 @@ class StampBatch:
             jacobian = np.broadcast_to(jacobian, (n, 2, 2))
         if jacobian.shape != (n, 2, 2):
             raise StampError("jacobian must have shape (N, 2, 2)", jacobian.shape, (n, 2, 2))
-        jacobian = np.ascontiguousarray(jacobian)
+        jacobian = np.array(jacobian)  # a copy: bad entries are replaced below
 
         row0 = _vector(row0, n, (ny - 1) / 2.0, "row0")
         col0 = _vector(col0, n, (nx - 1) / 2.0, "col0")
@@ -187,7 +226,23 @@ class StampBatch:
             if patch.shape != (n,):
                 raise StampError("patch must have N entries", patch.shape, (n,))
 
-        flags = np.zeros(n, dtype=np.int64)
+        if flags is None:
+            flags = np.zeros(n, dtype=np.int64)
+        else:
+            flags = np.asarray(flags)
+            if flags.shape != (n,) or not np.issubdtype(flags.dtype, np.integer):
+                raise StampError("flags must be N integers", (flags.shape, str(flags.dtype)),
+                                 (n,))
+            flags = flags.astype(np.int64)
+
+        bad_jac = bad_jacobians(jacobian)
+        if strict and bad_jac.any():
+            raise StampError("jacobian must be finite, non-singular and of plausible scale: "
+                             + ", ".join(f"id {i}" for i in ids[bad_jac]))
+        flags[bad_jac] |= F.BAD_GEOMETRY
+        # a harmless stand-in so PSF moments and kernels of the flagged object stay finite
+        jacobian[bad_jac] = pixel_jacobian()
+
         weight = weight.copy()
         bad_w = ~np.isfinite(weight) | (weight < 0)
         flags[bad_w.any(axis=(1, 2))] |= F.BAD_WEIGHT
@@ -209,13 +264,12 @@ class StampBatch:
         norm = np.where(psf_ok, psf_sum, 1.0)[:, None, None]
         psf = np.where(psf_ok[:, None, None], psf / norm, 0.0)
 
-        outside = (row0 < -0.5) | (row0 > ny - 0.5) | (col0 < -0.5) | (col0 > nx - 0.5)
-        outside |= ~np.isfinite(row0) | ~np.isfinite(col0)
-        outside |= (psf_row0 < -0.5) | (psf_row0 > py - 0.5)
-        outside |= (psf_col0 < -0.5) | (psf_col0 > px - 0.5)
+        outside = np.zeros(n, dtype=bool)
+        for cen, size in ((row0, ny), (col0, nx), (psf_row0, py), (psf_col0, px)):
+            outside |= ~((cen >= -0.5) & (cen <= size - 0.5))  # NaN is outside too
+            # non-finite centres of flagged objects become the stamp centre, for finite sums
+            cen[~np.isfinite(cen)] = (size - 1) / 2.0
         flags[outside] |= F.CEN_OUTSIDE
-        if not np.all(np.isfinite(jacobian)) or np.any(np.linalg.det(jacobian) == 0):
-            raise StampError("jacobian must be finite and non-singular")
 
         batch = cls(
             image=image, weight=weight, psf=np.ascontiguousarray(psf), jacobian=jacobian,
@@ -277,8 +331,9 @@ def _as_float_stack(arr, name: str, shape=None, nobj=None) -> np.ndarray:
         raise StampError(f"{name} shape must match image", arr.shape, tuple(shape))
     if nobj is not None and arr.shape[0] != nobj:
         raise StampError(f"{name} must have one entry per object", arr.shape[0], nobj)
-    if min(arr.shape[1:]) < 4:
-        raise StampError(f"{name} stamps are too small", arr.shape[1:], ">= 4x4")
+    if min(arr.shape[1:]) < MIN_STAMP:
+        raise StampError(f"{name} stamps are too small", arr.shape[1:],
+                         f">= {MIN_STAMP}x{MIN_STAMP}")
     return np.ascontiguousarray(arr, dtype=np.float64)
 
 

@@ -8,7 +8,9 @@ class InputError(ValueError):
 
 
 class MEDSError(InputError):
-    """A MEDS file is missing, malformed, truncated or lacks a required extension."""
+    """A MEDS file is malformed, truncated, unreadable or lacks a required extension, or
+    its ``object_data`` (``box_size``, ``start_row``, PSF sizes, Jacobians) disagrees
+    with its pixels for most objects."""
 
 
 class ZarrStoreError(InputError):

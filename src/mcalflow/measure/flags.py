@@ -32,6 +32,9 @@ PSF_FAILURE = 1 << 17  #: PSF moments or reconvolution kernel could not be measu
 METACAL_FAILURE = 1 << 18  #: metacal image operations failed
 TOO_MANY_MASKED = 1 << 19  #: masked fraction above the configured maximum
 BAD_NOISE = 1 << 20  #: supplied noise image non-finite
+#: stamp or PSF layout disagrees with the stored pixels (box_size, start_row, PSF sizes)
+#: so its pixels were not read, or the Jacobian is non-finite, singular or absurd
+BAD_GEOMETRY = 1 << 21
 
 FLAG_NAMES: dict[int, str] = {
     value: name
@@ -43,6 +46,7 @@ FLAG_VALUES: dict[str, int] = {name: value for value, name in FLAG_NAMES.items()
 #: bits that mean the object could not be measured at all
 INPUT_FLAGS = (
     BAD_IMAGE | BAD_WEIGHT | EMPTY_IMAGE | BAD_PSF | CEN_OUTSIDE | NO_GOOD_PIXELS | BAD_NOISE
+    | BAD_GEOMETRY
 )
 
 

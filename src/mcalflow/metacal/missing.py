@@ -54,7 +54,10 @@ def replace_masked(
     flags = np.zeros(len(image), dtype=np.int64)
     image = np.where(mask, 0.0, image)
     weight = weight.copy()
-    todo = np.flatnonzero(mask.any(axis=(1, 2)) & (~mask).any(axis=(1, 2)))
+    # an object with non-finite unmasked pixels is flagged BAD_IMAGE upstream and never
+    # measured: fitting it would only feed NaN/inf to the Gaussian fit
+    finite = np.isfinite(image).all(axis=(1, 2))
+    todo = np.flatnonzero(mask.any(axis=(1, 2)) & (~mask).any(axis=(1, 2)) & finite)
     if len(todo) == 0:
         return image, weight, mfrac, flags
 
