@@ -27,8 +27,8 @@ from mcalflow.batch import measure_batch
 from mcalflow.config import MetacalConfig
 from mcalflow.demo import simulate_exponentials
 from mcalflow.io import MEDSFile, MEDSWriter
-from mcalflow.pipeline.cluster import dask_client
 from mcalflow.pipeline import RunSpec, run_survey
+from mcalflow.pipeline.cluster import dask_client
 from mcalflow.stamps import StampBatch
 
 
