@@ -303,3 +303,42 @@ def test_read_only_out_is_one_error_line(tmp_path, capsys):
         assert "not writable" in _cli_error(["run", gal, "--out", str(mnt)], capsys)
     finally:
         subprocess.run(["umount", str(mnt)])
+
+
+# ------------------------------------------------ the whole command on corrupt files
+def test_corrupt_files_through_the_command(tmp_path, capsys):
+    """`mcalflow run` end to end: a refused file is one error line (exit 2, no parts);
+    one bad object in an accepted file is one flagged row and every object has its row."""
+    from meds_corrupt import set_card, set_column, small_batch
+
+    from mcalflow.measure import flags as F
+
+    batch = small_batch(8)
+    cases = {
+        "box40": lambda p: set_column(p, "box_size", 20),  # every box_size wrong: refused
+        "utf8": lambda p: set_card(p, "object_data", "TTYPE1", b"'\xff\xfe\xfd'"),
+        "onejac": lambda p: set_column(p, "dudcol", np.nan, index=[3]),
+        "onestart": lambda p: set_column(p, "start_row", 10**9, index=[5]),
+    }
+    for name, corrupt in cases.items():
+        path = str(tmp_path / f"{name}.fits")
+        write_meds(path, batch)
+        corrupt(path)
+        out = tmp_path / f"run-{name}"
+        code = main(["run", path, "--out", str(out), "--workers", "1", "--npatch", "2",
+                     "--no-progress"])
+        cap = capsys.readouterr()
+        assert "Traceback" not in cap.err, (name, cap.err)
+        if code == 2:
+            assert name in ("box40", "utf8"), (name, cap.err)
+            assert cap.err.startswith("mcalflow run: error:") and cap.err.count("\n") == 1
+            assert path in cap.err
+            assert not (out / "catalog").exists() or not list_parts(out / "catalog")
+        else:
+            assert code == 0 and name in ("onejac", "onestart"), (name, cap.err)
+            cat = _catalog(out)
+            assert cat.num_rows == len(batch)
+            flags = cat.column("flags").to_numpy()
+            bad = 3 if name == "onejac" else 5
+            assert flags[bad] & F.BAD_GEOMETRY
+            assert np.count_nonzero(flags & F.BAD_GEOMETRY) == 1
