@@ -74,10 +74,11 @@ def _run_locked(spec: RunSpec, plan: RunPlan, client, progress: bool) -> RunResu
           f"{len(plan.tasks)} tasks (finished parts are skipped); jackknife: {plan.patches}",
           flush=True)
 
-    t0 = time.perf_counter()
+    warm = 0.0
     if client is not None:  # workers load what the driver compiled instead of all compiling
         first = plan.inputs[0]
-        warm_kernels(first.path, spec.config, source=first.source, quiet=not progress)
+        warm = warm_kernels(first.path, spec.config, source=first.source, quiet=not progress)
+    t0 = time.perf_counter()
     graph = build_graph(plan.tasks, plan.layout, spec.config, sums_spec)
     totals = compute(graph, client, progress)
     elapsed = time.perf_counter() - t0
@@ -86,7 +87,7 @@ def _run_locked(spec: RunSpec, plan: RunPlan, client, progress: bool) -> RunResu
     summary.update(
         objects=n_obj, parts=counts["parts"], resumed_parts=counts["resumed_parts"],
         seconds=elapsed, objects_per_second=(n_obj / elapsed) if elapsed > 0 else None,
-        patches=plan.patches,
+        warmup_seconds=warm, patches=plan.patches,
     )
     write_outputs(spec.out, totals.sums, totals.report, summary, plan.shear)
     return RunResult(totals.sums, totals.report, summary)
