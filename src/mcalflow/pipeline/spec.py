@@ -1,8 +1,9 @@
 """What a run is: its specification (``RunSpec``, ``run.yaml``) and its record ``run.json``.
 
-``run.json`` records the inputs with their fingerprints, the configuration, the cuts and
-every part with its token, so a resumed run can refuse anything that would mix two
-catalogs and ``summarize`` can re-cut the catalog without re-measuring.
+``run.json`` records the inputs with their sizes and fingerprints, the configuration,
+the cuts and the batch size (the parts and their tokens follow from those), so a resumed
+run can refuse anything that would mix two catalogs and ``summarize`` can re-cut the
+catalog without re-measuring. It grows with the inputs, never with the objects.
 """
 
 from __future__ import annotations
@@ -33,8 +34,9 @@ class RunSpec:
 
     Attributes
     ----------
-    inputs : list of str
-        Paths or glob patterns, or one simulation directory (with ``sim.json``).
+    inputs : list of str or of StampSource
+        Paths or glob patterns, or one simulation directory (with ``sim.json``), or
+        opened readers (:class:`mcalflow.io.StampSource`, e.g. in-memory batches).
     out : str
         Output directory.
     config : MetacalConfig
