@@ -42,6 +42,8 @@ def plot_run(out: str, sums: ShearSums, report: RunReport, shear=None) -> str:
     if counts.any():
         axes[0].stairs(counts, edges, lw=1.5)
         axes[0].set_xscale("log")
+        used = np.flatnonzero(counts)  # the fixed bins span 0.1-1e4: show the occupied ones
+        axes[0].set_xlim(edges[used[0]], edges[used[-1] + 1])
     total = int(report.dataset["nobj"])
     axes[0].set(xlabel="S/N (noshear)", ylabel="objects",
                 title=f"{report.count('s2n')} of {total} measured on noshear")
