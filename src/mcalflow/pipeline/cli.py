@@ -108,12 +108,19 @@ def _dry_run(spec, args: argparse.Namespace) -> int:
           f"planned  in {seconds:.2f} s")
     per_core = f"{rate:.0f} objects/s on one core of this machine"
     if workers:
-        hours = plan.n_objects / (rate * workers) / 3600
-        print(f"estimate {hours:.3g} h on {workers} workers at {per_core}")
+        print(f"estimate {_duration(plan.n_objects / (rate * workers))} of measuring on "
+              f"{workers} workers at {per_core}")
     else:
-        hours = plan.n_objects / rate / 3600
-        print(f"estimate {hours:.3g} core-hours at {per_core} (divide by the workers)")
+        print(f"estimate {_duration(plan.n_objects / rate)} of measuring on one core at "
+              f"{per_core} (divide by the number of workers)")
     return 0
+
+
+def _duration(seconds: float) -> str:
+    for unit, size in (("h", 3600), ("min", 60)):
+        if seconds >= size:
+            return f"{seconds / size:.3g} {unit}"
+    return f"{seconds:.3g} s"
 
 
 def _summarize(args: argparse.Namespace) -> int:

@@ -67,7 +67,7 @@ def warm_kernels(path: str, config: MetacalConfig, start: int = 0, quiet: bool =
     return elapsed
 
 
-def measure_rate(path: str, config: MetacalConfig, start: int = 0, n: int = 50,
+def measure_rate(path: str, config: MetacalConfig, start: int = 0, n: int = 200,
                  source=None) -> float:
     """Objects per second per core: ``n`` objects of input ``path`` measured here, warm.
 
