@@ -342,3 +342,14 @@ def test_corrupt_files_through_the_command(tmp_path, capsys):
             bad = 3 if name == "onejac" else 5
             assert flags[bad] & F.BAD_GEOMETRY
             assert np.count_nonzero(flags & F.BAD_GEOMETRY) == 1
+
+
+def test_inputs_with_the_same_file_name_are_refused(tmp_path):
+    """Parts are named by input stem: a/gal.fits and b/gal.fits would overwrite each
+    other's parts and one input's rows would be missing from the catalog."""
+    for d in ("a", "b"):
+        os.makedirs(tmp_path / d)
+    a = _write(tmp_path / "a" / "gal.fits", seed=4)
+    b = _write(tmp_path / "b" / "gal.fits", seed=5)
+    with pytest.raises(ValueError, match="same file name"):
+        _run([a, b], tmp_path / "run")

@@ -12,6 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from mcalflow.io.catalog import part_name
 from mcalflow.io.fingerprint import fingerprint
 from mcalflow.io.inputs import expand_inputs, open_input
 from mcalflow.pipeline.graph import MAX_TASKS, InputPlan, Layout, Task, config_key, plan_tasks
@@ -187,7 +188,13 @@ def plan_run(spec: RunSpec, dry_run: bool = False, max_tasks: int = MAX_TASKS) -
         sources[item if isinstance(item, str) else src.name] = src
     paths = list(sources)
     if len(paths) != len(items):
-        raise ValueError(f"two inputs have the same name: {sorted(paths)}")
+        raise ValueError(f"two opened inputs have the same name: {sorted(paths)}")
+    stems: dict[str, str] = {}
+    for path in paths:  # parts are named by input stem: two inputs must not share one
+        other = stems.setdefault(part_name(path, 0), path)
+        if other != path:
+            raise ValueError(f"inputs {other} and {path} have the same file name; their "
+                             "catalog parts would overwrite each other (rename one)")
     if sum(len(src) for src in sources.values()) == 0:
         raise ValueError(f"no objects in the inputs {paths}")
     inputs = [InputPlan(path, len(src), _fingerprint(path, src),
