@@ -136,3 +136,42 @@ def test_dry_run_plans_without_writing(meds_path, tmp_path, capsys):
     text = capsys.readouterr().out
     assert f"objects  {N}" in text and "parts    5" in text and "estimate" in text
     assert not out.exists()
+
+
+def test_layouts_are_checked_on_the_workers_not_the_driver(meds_path, tmp_path, monkeypatch):
+    """The driver reads headers only; each layout is checked once, where the graph runs
+    (here a worker process, where the broken driver-side check does not reach), and the
+    plan's readers come back checked, with the same results as a driver-side check."""
+    import mcalflow.io.meds as meds
+
+    def refuse(*args, **kwargs):
+        raise AssertionError("the driver checked a MEDS layout")
+
+    _sync(_spec(meds_path, tmp_path / "ref"))
+    want = _bits(str(tmp_path / "ref"))
+    monkeypatch.setattr(meds, "_check_file_geometry", refuse)
+    with dask_client(workers=1, quiet=True) as client:
+        plan = plan_run(_spec(meds_path, tmp_path / "run"), client=client)
+        assert all(inp.source.layout_checked for inp in plan.inputs)
+        run_survey(_spec(meds_path, tmp_path / "run"), client=client, progress=False, plan=plan)
+    assert _bits(str(tmp_path / "run")) == want
+    with pytest.raises(AssertionError, match="driver checked"):  # the patch is in force here
+        plan_run(_spec(meds_path, tmp_path / "sync"))
+
+
+def test_bad_layout_found_on_a_worker_is_one_error_line(meds_path, tmp_path, capsys):
+    """A file whose box_size disagrees with its pixels everywhere passes the header read
+    and is refused by the layout check on the cluster: one error line, nothing written."""
+    import shutil
+
+    from meds_corrupt import set_column
+
+    bad = tmp_path / "bad.fits"
+    shutil.copy(meds_path, bad)
+    set_column(bad, "box_size", 20)
+    out = tmp_path / "out"
+    assert main(["run", str(bad), "--out", str(out), "--workers", "1", "--no-progress",
+                 "--batch-size", "8"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.startswith(f"mcalflow run: error: {bad}: ")
+    assert not (out / "run.json").exists() and not (out / "catalog").exists()

@@ -108,7 +108,8 @@ def expand_inputs(paths: str | os.PathLike | Iterable[str | os.PathLike]) -> lis
     return sorted(found)
 
 
-def open_input(path: str | os.PathLike | StampSource) -> StampSource:
+def open_input(path: str | os.PathLike | StampSource,
+               check_layout: bool = True) -> StampSource:
     """Open a MEDS file or Zarr stamp store, chosen by its content, not only its name.
 
     Parameters
@@ -116,6 +117,9 @@ def open_input(path: str | os.PathLike | StampSource) -> StampSource:
     path : str, os.PathLike or StampSource
         A FITS/MEDS file (``.fits``, ``.fits.fz``, ...), a Zarr store directory, or an
         already opened source (returned unchanged).
+    check_layout : bool
+        False: a MEDS file's headers only, its layout checked later
+        (:meth:`MEDSFile.check_layout`, or the first read).
 
     Returns
     -------
@@ -140,7 +144,7 @@ def open_input(path: str | os.PathLike | StampSource) -> StampSource:
     with open(path, "rb") as fh:
         head = fh.read(9)
     if head.startswith(b"SIMPLE  ="):
-        return MEDSFile(path)  # plain or tile-compressed (.fits.fz) FITS
+        return MEDSFile(path, check_layout=check_layout)  # plain or tile-compressed (.fits.fz) FITS
     if head.startswith(b"\x1f\x8b"):
         raise InputError(
             f"{path}: gzip-compressed file; FITS cannot be read lazily in slices from gzip, "

@@ -5,11 +5,14 @@ A :class:`MEDSFile` stores only the path and a few validated facts; every
 pickled, so Dask tasks must open their own) and reads only the rows and pixel ranges
 it needs.
 
-Opening checks the stored layout once (headers plus one read of the geometry columns
-of ``object_data``): a file whose ``box_size``, ``start_row``, PSF sizes or Jacobians
-disagree with its pixels for most objects is refused with a :class:`MEDSError`; the
-few objects that disagree are remembered (O(bad objects), so the reader stays cheap
-to pickle) and become rows flagged ``BAD_GEOMETRY``.
+Opening checks the headers; the stored layout is checked once per reader (one read
+of the geometry columns of ``object_data``), at open or, with ``check_layout=False``,
+by :meth:`MEDSFile.check_layout` or the first read. A file whose ``box_size``,
+``start_row``, PSF sizes or Jacobians disagree with its pixels for most objects is
+refused with a :class:`MEDSError`; the few objects that disagree are remembered (O(bad
+objects), so the reader stays cheap to pickle) and become rows flagged ``BAD_GEOMETRY``.
+The planner of a survey opens headers only and checks layouts on the workers, since the
+layout read costs ~20 ms per 50 000 objects and a survey has thousands of files.
 """
 
 from __future__ import annotations
@@ -39,6 +42,9 @@ class MEDSFile:
     ----------
     path : str or os.PathLike
         The MEDS file.
+    check_layout : bool
+        Check the layout now (default). False checks the headers only; the layout is
+        then checked by :meth:`check_layout`, or by the first :meth:`read_batch`.
 
     Raises
     ------
@@ -51,10 +57,27 @@ class MEDSFile:
         the stored pixels for most objects.
     """
 
-    def __init__(self, path: str | os.PathLike):
+    def __init__(self, path: str | os.PathLike, check_layout: bool = True):
         self.path = os.fspath(path)
-        self._info = _validate(self.path)
+        self._info = _validate(self.path, layout=check_layout)
         self._metadata: dict | None = None
+
+    @property
+    def layout_checked(self) -> bool:
+        """Whether the layout of ``object_data`` has been checked against the pixels."""
+        return self._info.checked
+
+    def check_layout(self) -> MEDSFile:
+        """Check the layout (once; later calls return at once) and return the reader.
+
+        Raises
+        ------
+        MEDSError
+            As the constructor, for a layout that disagrees with the pixels.
+        """
+        if not self._info.checked:
+            self._info = _check_file_geometry(self.path, self._info)
+        return self
 
     @property
     def name(self) -> str:
@@ -134,7 +157,7 @@ class MEDSFile:
         -------
         StampBatch
         """
-        info = self._info
+        info = self.check_layout()._info
         start, stop = check_range(start, stop, info.n, self.path)
         if cutout < 0:
             raise IndexError(f"{self.path}: cutout index must be >= 0, got {cutout}")
@@ -268,6 +291,7 @@ class _FileInfo:
     bad_psf: np.ndarray
     fallback_box: int  # stamp shape for a range without one readable stamp
     fallback_psf: tuple[int, int]
+    checked: bool = True  # layout checked (False: headers only, bad_* not known yet)
 
     @property
     def read_columns(self) -> list[str]:
@@ -334,8 +358,9 @@ def _reading(path: str, what: str):
         raise MEDSError(f"{path}: cannot read {what}: {_one_line(err)}") from err
 
 
-def _validate(path: str) -> _FileInfo:
-    """Check the file, its layout and its geometry; what :class:`MEDSFile` keeps."""
+def _validate(path: str, layout: bool = True) -> _FileInfo:
+    """Check the file's headers and (``layout``) its geometry; what :class:`MEDSFile`
+    keeps."""
     if not os.path.exists(path):
         raise FileNotFoundError(f"MEDS file not found: {path}")
     if os.path.isdir(path):
@@ -382,25 +407,29 @@ def _validate(path: str) -> _FileInfo:
         if n < 1:
             raise MEDSError(f"{path}: object_data has no rows: no objects to measure")
         psf_shape = _check_columns(path, columns, dtype)
-        wanted = list(dict.fromkeys(
-            ["id", "ncutout", "box_size", "start_row", "psf_start_row", *psf_shape,
-             *(c for row in L.JACOBIAN_COLUMNS for c in row)]))
-        with _reading(path, "the object_data table"):
-            od = hdu.read(columns=wanted)
 
     cut_naxis = {e: v for e, v in naxis.items() if e != L.PSF}
     if len(set(cut_naxis.values())) > 1:
         raise MEDSError(f"{path}: cutout extensions differ in length ({cut_naxis} pixels); "
                         "they must share one start_row/box_size layout")
-    image_naxis = naxis[L.IMAGE]
-    width = L.per_cutout(od["start_row"], n).shape[1]
     info = _FileInfo(
-        n=n, extensions=extensions, columns=columns, psf_shape=psf_shape, width=width,
-        image_naxis=image_naxis, psf_naxis=naxis[L.PSF], bad_image=np.zeros(0, np.int64),
+        n=n, extensions=extensions, columns=columns, psf_shape=psf_shape,
+        width=int(np.prod(dtype["start_row"].shape, dtype=np.int64)),
+        image_naxis=naxis[L.IMAGE], psf_naxis=naxis[L.PSF], bad_image=np.zeros(0, np.int64),
         bad_psf=np.zeros(0, np.int64), fallback_box=MIN_STAMP,
-        fallback_psf=(MIN_STAMP, MIN_STAMP),
+        fallback_psf=(MIN_STAMP, MIN_STAMP), checked=False,
     )
-    return _check_geometry(path, od, info)
+    return _check_file_geometry(path, info) if layout else info
+
+
+def _check_file_geometry(path: str, info: _FileInfo) -> _FileInfo:
+    """Read the geometry columns of ``object_data`` and check them (:func:`_check_geometry`)."""
+    wanted = list(dict.fromkeys(
+        ["id", "ncutout", "box_size", "start_row", "psf_start_row", *info.psf_shape,
+         *(c for row in L.JACOBIAN_COLUMNS for c in row)]))
+    with _reading(path, "the object_data table"), fitsio.FITS(path) as f:
+        od = f[L.OBJECT_DATA].read(columns=wanted)
+    return _check_geometry(path, od, replace(info, checked=True))
 
 
 def _check_columns(path: str, columns, dtype: np.dtype) -> tuple[str, str]:

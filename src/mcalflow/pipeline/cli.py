@@ -50,7 +50,7 @@ def _run(args: argparse.Namespace) -> int:
 
     from mcalflow.pipeline.cluster import ClusterError, cluster_options, dask_client
     from mcalflow.pipeline.lock import run_lock
-    from mcalflow.pipeline.plan import plan_run
+    from mcalflow.pipeline.plan import open_inputs, plan_run
     from mcalflow.pipeline.report import format_summary
     from mcalflow.pipeline.run import run_survey
     from mcalflow.pipeline.spec import RunSpec, load_config
@@ -68,7 +68,7 @@ def _run(args: argparse.Namespace) -> int:
         if args.dry_run:
             return _dry_run(spec, args)
         hold.enter_context(run_lock(spec.out))
-        plan = plan_run(spec)  # every input and run-directory error before a cluster starts
+        opened = open_inputs(spec)  # missing and unreadable inputs before a cluster starts
     except USER_ERRORS as err:
         hold.close()
         print(f"mcalflow run: error: {err}", file=sys.stderr)
@@ -76,7 +76,9 @@ def _run(args: argparse.Namespace) -> int:
     with hold:
         try:  # TLS settings and the scheduler checked before anything runs
             client = hold.enter_context(dask_client(**cluster_options(args)))
-        except ClusterError as err:
+            # layouts are checked on the workers; run-directory errors before any work
+            plan = plan_run(spec, client=client, opened=opened)
+        except (ClusterError, *USER_ERRORS) as err:
             print(f"mcalflow run: error: {err}", file=sys.stderr)
             return 2
         result = run_survey(spec, client=client, progress=not args.no_progress, plan=plan)

@@ -374,3 +374,22 @@ def build_graph(tasks: list[Task], layout: Layout, config: MetacalConfig | None,
     bag = db.from_sequence(tasks, partition_size=1)
     return bag.reduction(partial(_run_tasks, layout=layout, config=config, spec=spec), _add,
                          split_every=split_every)
+
+
+def compute(graph, client=None, progress: bool = False):
+    """Compute a dask collection (e.g. of :func:`build_graph`) on ``client``, or the default
+    scheduler, with a progress bar if asked."""
+    if client is not None:
+        future = client.compute(graph)
+        if progress:
+            from distributed import progress as dask_progress
+
+            dask_progress(future, interval="1s")
+            print()
+        return future.result()
+    if progress:
+        from dask.diagnostics import ProgressBar
+
+        with ProgressBar():
+            return graph.compute()
+    return graph.compute()

@@ -1,8 +1,12 @@
 """Plan a run once, before any work: inputs, fingerprints, parts and jackknife patches.
 
-One pass over the inputs: each is opened (and validated) once on the driver, and the
-opened reader travels with its parts, so workers read their ranges without validating
-the file again. Patch centres are fitted on a bounded sample of positions.
+One pass over the inputs: the driver reads the headers of each once
+(:func:`open_inputs`); the layout of every MEDS file (one read of its ``object_data``
+geometry, ~20 ms per 50 000 objects, minutes on one core for a survey of 20 000 files)
+is checked where the graph runs, one wave of tasks before any part is measured
+(:func:`check_layouts`). The checked reader travels with its parts, so workers read
+their ranges without checking the file again. Patch centres are fitted on a bounded
+sample of positions.
 """
 
 from __future__ import annotations
@@ -10,12 +14,21 @@ from __future__ import annotations
 import os
 from dataclasses import dataclass
 
+import dask.bag as db
 import numpy as np
 
 from mcalflow.io.catalog import part_name
 from mcalflow.io.fingerprint import fingerprint
 from mcalflow.io.inputs import expand_inputs, open_input
-from mcalflow.pipeline.graph import MAX_TASKS, InputPlan, Layout, Task, config_key, plan_tasks
+from mcalflow.pipeline.graph import (
+    MAX_TASKS,
+    InputPlan,
+    Layout,
+    Task,
+    compute,
+    config_key,
+    plan_tasks,
+)
 from mcalflow.pipeline.spec import RUN_JSON, RunSpec, check_same_run, write_run_json
 from mcalflow.stats.patches import fit_patch_centers, sample_positions
 
@@ -68,6 +81,105 @@ class RunPlan:
     @property
     def n_parts(self) -> int:
         return sum(-(-inp.n // self.layout.batch_size) for inp in self.inputs)
+
+
+@dataclass(frozen=True)
+class OpenedInputs:
+    """The inputs of a run with their headers read (:func:`open_inputs`).
+
+    Attributes
+    ----------
+    sources : dict
+        ``{path (or name of an opened source): reader}`` in run order; MEDS layouts not
+        checked yet.
+    fingerprints : dict
+        ``{path: fingerprint}`` of the same inputs.
+    halves : dict or None
+        ``{path: "plus" | "minus"}`` for paired runs.
+    shear : tuple or None
+        True shear of the plus half, for paired runs.
+    """
+
+    sources: dict
+    fingerprints: dict
+    halves: dict[str, str] | None
+    shear: tuple | None
+
+
+def open_inputs(spec: RunSpec) -> OpenedInputs:
+    """Resolve, open (headers only) and fingerprint the inputs of ``spec``, and refuse a
+    run directory that holds another run (unless ``spec.overwrite``).
+
+    Cheap (about a millisecond per MEDS file), so every missing, unreadable or
+    misnamed input, and a run directory of another run, is reported before a cluster
+    starts.
+
+    Raises
+    ------
+    ValueError, OSError
+        With a message for the user: bad inputs, a changed input, a different run.
+    """
+    items, halves, shear = resolve_inputs(spec)
+    sources = {}
+    for item in items:
+        src = open_input(item, check_layout=False)
+        sources[item if isinstance(item, str) else src.name] = src
+    paths = list(sources)
+    if len(paths) != len(items):
+        raise ValueError(f"two opened inputs have the same name: {sorted(paths)}")
+    stems: dict[str, str] = {}
+    for path in paths:  # parts are named by input stem: two inputs must not share one
+        other = stems.setdefault(part_name(path, 0), path)
+        if other != path:
+            raise ValueError(f"inputs {other} and {path} have the same file name; their "
+                             "catalog parts would overwrite each other (rename one)")
+    if sum(len(src) for src in sources.values()) == 0:
+        raise ValueError(f"no objects in the inputs {paths}")
+    fingerprints = {path: _fingerprint(path, src) for path, src in sources.items()}
+    if not spec.overwrite:
+        check_same_run(spec, paths, fingerprints)
+    return OpenedInputs(sources, fingerprints, halves, shear)
+
+
+def check_layouts(sources: dict, client=None) -> dict:
+    """Check the layout of every input whose layout is not checked yet, in parallel.
+
+    On the cluster of ``client``, one task per group of inputs (at most
+    :data:`MAX_TASKS`); the checked readers come back (each O(bad objects) in size) to
+    travel with their parts. Without a client, in this process, one after another.
+
+    Returns
+    -------
+    dict
+        ``sources`` with checked readers.
+
+    Raises
+    ------
+    MEDSError
+        The first input whose layout disagrees with its pixels.
+    """
+    todo = [key for key, src in sources.items() if not getattr(src, "layout_checked", True)]
+    if not todo:
+        return sources
+    if client is None:
+        checked = [sources[k].check_layout() for k in todo]
+    else:
+        bag = db.from_sequence([sources[k] for k in todo],
+                               npartitions=min(len(todo), MAX_TASKS))
+        checked = compute(bag.map(_checked), client)
+        errors = [c for c in checked if isinstance(c, Exception)]
+        if errors:
+            raise errors[0]
+    return {**sources, **dict(zip(todo, checked, strict=True))}
+
+
+def _checked(source):
+    """The checked reader, or the user error it raised (returned, not raised, so the
+    worker logs no traceback for what is one line for the user)."""
+    try:
+        return source.check_layout()
+    except (ValueError, OSError) as err:
+        return err
 
 
 def resolve_inputs(spec: RunSpec) -> tuple[list[str], dict[str, str] | None, tuple | None]:
@@ -168,49 +280,48 @@ def _patch_plan(sources: dict, npatch: int) -> tuple[np.ndarray | None, str]:
     return fit_patch_centers(ra, dec, npatch), f"{npatch} sky patches (k-means on ra, dec)"
 
 
-def plan_run(spec: RunSpec, dry_run: bool = False, max_tasks: int = MAX_TASKS) -> RunPlan:
+def plan_run(spec: RunSpec, dry_run: bool = False, max_tasks: int = MAX_TASKS, client=None,
+             opened: OpenedInputs | None = None) -> RunPlan:
     """Everything a run needs to know before it starts, checked before any work.
 
-    Opens and validates each input once, fingerprints it, refuses a run directory that
-    holds another run (another configuration, another version of an input), cuts the
-    work into tasks, fits the jackknife patches, and writes ``run.json``. With
+    Reads each input's headers once and fingerprints it, refuses a run directory that
+    holds another run (another configuration, another version of an input), checks the
+    MEDS layouts where the graph runs (``client``; not with ``dry_run``), cuts the work
+    into tasks, fits the jackknife patches, and writes ``run.json``. With
     ``dry_run`` nothing is written or removed.
+
+    Parameters
+    ----------
+    spec : RunSpec
+    dry_run : bool
+    max_tasks : int
+    client : distributed.Client, optional
+        Where the layouts are checked; None checks them in this process.
+    opened : OpenedInputs, optional
+        From :func:`open_inputs` (e.g. before a cluster was started); opened here when
+        omitted.
 
     Raises
     ------
     ValueError, OSError
         With a message for the user: bad inputs, a changed input, a different run.
     """
-    items, halves, shear = resolve_inputs(spec)
-    sources = {}
-    for item in items:  # opening validates
-        src = open_input(item)
-        sources[item if isinstance(item, str) else src.name] = src
-    paths = list(sources)
-    if len(paths) != len(items):
-        raise ValueError(f"two opened inputs have the same name: {sorted(paths)}")
-    stems: dict[str, str] = {}
-    for path in paths:  # parts are named by input stem: two inputs must not share one
-        other = stems.setdefault(part_name(path, 0), path)
-        if other != path:
-            raise ValueError(f"inputs {other} and {path} have the same file name; their "
-                             "catalog parts would overwrite each other (rename one)")
-    if sum(len(src) for src in sources.values()) == 0:
-        raise ValueError(f"no objects in the inputs {paths}")
-    inputs = [InputPlan(path, len(src), _fingerprint(path, src),
+    opened = opened or open_inputs(spec)
+    sources, halves = opened.sources, opened.halves
+    if not dry_run:
+        sources = check_layouts(sources, client)
+    inputs = [InputPlan(path, len(src), opened.fingerprints[path],
                         None if halves is None else halves[path], src)
               for path, src in sources.items()]
     if spec.overwrite and not dry_run:
         clear_run(spec.out)
-    if not spec.overwrite:
-        check_same_run(spec, paths, {inp.path: inp.fingerprint for inp in inputs})
     catalog_dir = os.path.join(spec.out, "catalog")
     if not dry_run:
         os.makedirs(catalog_dir, exist_ok=True)
     layout = Layout(catalog_dir, spec.batch_size, config_key(spec.config))
     tasks = plan_tasks(inputs, spec.batch_size, max_tasks)
     centers, patches = _patch_plan(sources, spec.npatch)
-    plan = RunPlan(inputs, shear, layout, tasks, centers, patches)
+    plan = RunPlan(inputs, opened.shear, layout, tasks, centers, patches)
     if not dry_run:
         write_run_json(spec, plan)
     return plan

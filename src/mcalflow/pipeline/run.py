@@ -11,7 +11,7 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass
 
-from mcalflow.pipeline.graph import SumsSpec, Totals, build_graph, plan_tasks
+from mcalflow.pipeline.graph import SumsSpec, build_graph, compute, plan_tasks
 from mcalflow.pipeline.lock import run_lock
 from mcalflow.pipeline.plan import RunPlan, plan_run
 from mcalflow.pipeline.report import summarize_sums, write_outputs
@@ -91,24 +91,6 @@ def _run_locked(spec: RunSpec, plan: RunPlan, client, progress: bool) -> RunResu
     )
     write_outputs(spec.out, totals.sums, totals.report, summary, plan.shear)
     return RunResult(totals.sums, totals.report, summary)
-
-
-def compute(graph, client=None, progress: bool = False) -> Totals:
-    """Compute a graph of :func:`build_graph` on ``client`` (or the default scheduler)."""
-    if client is not None:
-        future = client.compute(graph)
-        if progress:
-            from distributed import progress as dask_progress
-
-            dask_progress(future, interval="1s")
-            print()
-        return future.result()
-    if progress:
-        from dask.diagnostics import ProgressBar
-
-        with ProgressBar():
-            return graph.compute()
-    return graph.compute()
 
 
 def summarize_catalog(out: str, cuts, npatch: int | None = None, client=None,
