@@ -6,10 +6,14 @@ driver doing one thing):
     python benchmarks/bench_scale.py plan [--max 1e9]
     python benchmarks/bench_scale.py throughput [--max 1e6] [--results FILE]
 
-``plan``: ``plan_run`` (open, validate and fingerprint every input, cut tasks, patches,
-write run.json) for 1e6 ... 1e9 objects as inputs of 50 000 objects: a synthetic input
-type (no pixels, the planner alone) up to 1e9, and real MEDS files (small stamps; the
-driver opens and validates every file) up to 1e7. Prints seconds and peak RSS.
+``plan``: ``plan_run`` (read headers and fingerprint every input, check MEDS layouts,
+cut tasks, patches, write run.json) for 1e6 ... 1e9 objects as inputs of 50 000
+objects: a synthetic input type (no pixels, the planner alone), and real MEDS files
+(symbolic links to one file of 50 000 tiny stamps, so 1e9 objects fit on a disk; the
+page cache holds it, so a cold parallel filesystem costs more per header). For MEDS the
+driver reads the headers and the layouts are checked on LocalCluster(2) (``--check
+local``), or on the driver (``--check driver``, what planning cost before). Prints the
+driver's seconds, the layout-check wave's seconds, and the driver's peak RSS.
 
 ``throughput``: ``mcalflow run``'s pipeline on LocalCluster(2) at 1e4, 1e5, 1e6 objects
 (the inputs are symbolic links to one tiled MEDS file of 1e4 objects, so disk stays
@@ -87,12 +91,15 @@ def write_header_meds(path: str, n: int, box: int = 8) -> None:
             f.write(pix, extname=ext)
 
 
-def _plan_child(kind: str, n_inputs: int, work: str) -> dict:
-    """Run in a subprocess: plan ``n_inputs`` inputs, report time and peak RSS."""
+def _plan_child(kind: str, n_inputs: int, work: str, check: str) -> dict:
+    """Run in a subprocess: plan ``n_inputs`` inputs, report times and peak RSS."""
+    import contextlib
     import resource
 
     from mcalflow.config import MetacalConfig
     from mcalflow.pipeline import RunSpec, plan_run
+    from mcalflow.pipeline.cluster import dask_client
+    from mcalflow.pipeline.plan import check_layouts, open_inputs
 
     if kind == "synthetic":
         inputs = [SyntheticStamps(f"synth{i:05d}", PER_INPUT) for i in range(n_inputs)]
@@ -101,41 +108,63 @@ def _plan_child(kind: str, n_inputs: int, work: str) -> dict:
         inputs = [os.path.join(src, f"in{i:05d}.fits") for i in range(n_inputs)]
     out = tempfile.mkdtemp(dir=work, prefix="plan-")
     spec = RunSpec(inputs=inputs, out=out, config=MetacalConfig(), batch_size=500)
-    t0 = time.perf_counter()
-    plan = plan_run(spec)
-    seconds = time.perf_counter() - t0
+    local = kind == "meds" and check == "local"
+    with dask_client(workers=2, quiet=True) if local else contextlib.nullcontext() as client:
+        t0 = time.perf_counter()
+        opened = open_inputs(spec)  # the driver: headers, fingerprints
+        t1 = time.perf_counter()
+        checked = check_layouts(opened.sources, client)  # workers (or the driver)
+        t2 = time.perf_counter()
+        opened = type(opened)(checked, opened.fingerprints, opened.halves, opened.shear)
+        plan = plan_run(spec, opened=opened)  # tasks, patches, run.json
+        t3 = time.perf_counter()
     rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # KiB -> MiB
-    return {"kind": kind, "objects": plan.n_objects, "inputs": n_inputs, "parts": plan.n_parts,
-            "tasks": len(plan.tasks), "seconds": seconds, "peak_rss_mb": rss,
+    return {"kind": kind, "check": check if kind == "meds" else "-", "objects": plan.n_objects,
+            "inputs": n_inputs, "parts": plan.n_parts, "tasks": len(plan.tasks),
+            "driver_seconds": (t1 - t0) + (t3 - t2), "check_seconds": t2 - t1,
+            "peak_rss_mb": rss,
             "run_json_kb": os.path.getsize(os.path.join(out, "run.json")) / 1024}
 
 
-def plan_table(max_n: float, work: str) -> None:
-    os.makedirs(os.path.join(work, "meds"), exist_ok=True)
-    rows = []
+def plan_table(max_n: float, work: str, check: str, results: str) -> None:
+    meds = os.path.join(work, "meds")
+    os.makedirs(meds, exist_ok=True)
+    template = os.path.join(work, "header_template.fits")
+    if not os.path.exists(template):
+        write_header_meds(template, PER_INPUT)
+    done = []
+    if os.path.exists(results):
+        with open(results) as fh:
+            done = [json.loads(line) for line in fh]
     sizes = [int(10**k) for k in range(6, 10) if 10**k <= max_n]
     for kind in ("synthetic", "meds"):
         for n in sizes:
+            key = {"kind": kind, "objects": n, "check": check if kind == "meds" else "-"}
+            old = [r for r in done if all(r[k] == v for k, v in key.items())]
+            if old:
+                print(_fmt_plan(old[0]) + "  (from " + results + ")", flush=True)
+                continue
             n_inputs = n // PER_INPUT
             if kind == "meds":
-                if n > 1e7:
-                    continue
                 for i in range(n_inputs):
-                    path = os.path.join(work, "meds", f"in{i:05d}.fits")
-                    if not os.path.exists(path):
-                        write_header_meds(path, PER_INPUT)
+                    path = os.path.join(meds, f"in{i:05d}.fits")
+                    if not os.path.lexists(path):
+                        os.symlink(template, path)
             code = f"import sys, json; sys.path.insert(0, {HERE!r}); import bench_scale as b; " \
-                   f"print(json.dumps(b._plan_child({kind!r}, {n_inputs}, {work!r})))"
+                   f"print(json.dumps(b._plan_child({kind!r}, {n_inputs}, {work!r}, {check!r})))"
             out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                                  check=True).stdout
-            rows.append(json.loads(out.strip().splitlines()[-1]))
-            print(_fmt_plan(rows[-1]), flush=True)
+            row = json.loads(out.strip().splitlines()[-1])
+            with open(results, "a") as fh:
+                fh.write(json.dumps(row) + "\n")
+            print(_fmt_plan(row), flush=True)
 
 
 def _fmt_plan(r: dict) -> str:
-    return (f"{r['kind']:>10} {r['objects']:>12.0e} objects {r['inputs']:>6} inputs "
-            f"{r['parts']:>9} parts {r['tasks']:>5} tasks  plan {r['seconds']:8.2f} s  "
-            f"peak RSS {r['peak_rss_mb']:7.0f} MB  run.json {r['run_json_kb']:8.0f} kB")
+    return (f"{r['kind']:>10} {r['objects']:>8.0e} objects {r['inputs']:>6} inputs "
+            f"{r['parts']:>9} parts {r['tasks']:>5} tasks  driver {r['driver_seconds']:7.2f} s  "
+            f"layout check ({r['check']}) {r['check_seconds']:7.2f} s  "
+            f"peak RSS {r['peak_rss_mb']:6.0f} MB  run.json {r['run_json_kb']:6.0f} kB")
 
 
 def _throughput_child(n_links: int, work: str) -> dict:
@@ -224,11 +253,14 @@ def main() -> None:
     p.add_argument("--max", type=float, default=None, help="largest N (default 1e9 / 1e6)")
     p.add_argument("--work", default=os.path.join(tempfile.gettempdir(), "mcalflow-scale"),
                    help="scratch directory (kept between runs: files are reused)")
-    p.add_argument("--results", default=None, help="throughput rows (JSON lines) to resume")
+    p.add_argument("--results", default=None, help="rows (JSON lines) to resume from")
+    p.add_argument("--check", choices=("local", "driver"), default="local",
+                   help="plan: where MEDS layouts are checked (LocalCluster(2) or the driver)")
     args = p.parse_args()
     os.makedirs(args.work, exist_ok=True)
     if args.what == "plan":
-        plan_table(args.max or 1e9, args.work)
+        plan_table(args.max or 1e9, args.work, args.check,
+                   args.results or os.path.join(args.work, "plan.jsonl"))
     else:
         throughput_table(args.max or 1e6, args.work,
                          args.results or os.path.join(args.work, "throughput.jsonl"))

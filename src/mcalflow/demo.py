@@ -10,7 +10,6 @@ from __future__ import annotations
 import argparse
 import time
 
-import galsim
 import numpy as np
 
 from mcalflow.batch import measure_batch
@@ -44,6 +43,8 @@ def simulate_exponentials(
     -------
     StampBatch
     """
+    import galsim  # here, so that every `mcalflow` command does not pay its import
+
     psf = galsim.Moffat(beta=3.5, fwhm=0.9).shear(g1=0.0, g2=0.025)
     psf_img = psf.drawImage(nx=25, ny=25, scale=PIXEL_SCALE).array
     images = np.empty((n, STAMP, STAMP))

@@ -252,6 +252,10 @@ class _StampReader:
                 flat = np.asarray(hdu[lo:hi])
             except OSError:  # e.g. a corrupt compressed tile: find the stamps it hits
                 flat = None
+        if flat is not None and self._packed(idx, sizes, lo):
+            # the usual file: equal stamps back to back, nothing to pad; one reshape
+            out[:] = flat.reshape(out.shape)
+            return out
         errors = []
         for i in idx:
             s, size = int(self.starts[i]), int(sizes[i])
@@ -269,6 +273,15 @@ class _StampReader:
             raise MEDSError(f"{self.path}: cannot read {hdu.get_extname()}: "
                             f"{_one_line(errors[0])}")
         return out
+
+
+    def _packed(self, idx: np.ndarray, sizes: np.ndarray, lo: int) -> bool:
+        """Every stamp is read, of the output shape, and they lie back to back from ``lo``."""
+        n = len(self.starts)
+        if idx.size != n or not np.all(self.shapes == self.out_shape):
+            return False
+        size = int(sizes[0])
+        return bool(np.array_equal(self.starts, lo + size * np.arange(n)))
 
 
 def _inside(start: np.ndarray, size: np.ndarray, naxis: int) -> np.ndarray:

@@ -241,6 +241,13 @@ def _es_hat(x: np.ndarray, w: int, beta: float, npad: int) -> np.ndarray:
     return np.cos(2 * np.pi * np.outer(x, tau) / npad) @ phi
 
 
+def load_tables() -> None:
+    """Build the tables the engine makes once per process (GalSim's Lanczos transform,
+    which imports GalSim), so that a warm-up or a worker's start pays for them rather
+    than the first batch."""
+    _uhat_table()
+
+
 @lru_cache(maxsize=4)
 def _uhat_table(dk: float = 1e-4) -> np.ndarray:
     """1-d transform of GalSim's Lanczos-15 interpolant (conserve_dc), tabulated in |k|."""

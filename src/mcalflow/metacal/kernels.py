@@ -24,13 +24,16 @@ and by the ``gauss`` estimator.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
-import galsim
 import numpy as np
 
 from mcalflow.measure import admom
 from mcalflow.measure import flags as F
 from mcalflow.metacal.wcs import center_offset, galsim_wcs
+
+if TYPE_CHECKING:
+    import galsim
 
 SYMMETRIZE_ANGLES_DEG = tuple(range(0, 360, 30))
 #: largest ``1 + 2(d - 1)``: d = sqrt(lambda_max / (T/2)) <= sqrt(2). The symmetrized
@@ -157,6 +160,8 @@ def make_kernels(
 
 def galsim_kernel(kernels: Kernels, i: int, jacobian: np.ndarray) -> galsim.GSObject:
     """The GalSim profile of kernel ``i`` (sky frame)."""
+    import galsim  # only the GalSim engine and symmetrize need it (see wcs.py)
+
     if kernels.image is None:
         return galsim.Gaussian(sigma=float(kernels.sigma[i]))
     img = galsim.Image(kernels.image[i], wcs=galsim_wcs(jacobian))
@@ -179,6 +184,8 @@ def _symmetrized_size(psf_shape, dilation: float) -> int:
 
 
 def _draw_symmetrized(psf, jacobian, row0, col0, dilation, size) -> np.ndarray:
+    import galsim
+
     wcs = galsim_wcs(jacobian)
     psf_ii = galsim.InterpolatedImage(
         galsim.Image(psf, wcs=wcs), x_interpolant=X_INTERPOLANT,

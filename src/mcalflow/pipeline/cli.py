@@ -48,11 +48,8 @@ def register(sub) -> None:
 def _run(args: argparse.Namespace) -> int:
     import contextlib
 
-    from mcalflow.pipeline.cluster import ClusterError, cluster_options, dask_client
+    from mcalflow.pipeline.cluster import ClusterError, StartingClient, cluster_options
     from mcalflow.pipeline.lock import run_lock
-    from mcalflow.pipeline.plan import open_inputs, plan_run
-    from mcalflow.pipeline.report import format_summary
-    from mcalflow.pipeline.run import run_survey
     from mcalflow.pipeline.spec import RunSpec, load_config
 
     hold = contextlib.ExitStack()
@@ -68,14 +65,24 @@ def _run(args: argparse.Namespace) -> int:
         if args.dry_run:
             return _dry_run(spec, args)
         hold.enter_context(run_lock(spec.out))
-        opened = open_inputs(spec)  # missing and unreadable inputs before a cluster starts
-    except USER_ERRORS as err:
+        # the workers spawn and import while this process imports the pipeline, reads the
+        # inputs' headers and loads its kernels (a refused run prints only its error)
+        starting = hold.enter_context(StartingClient(**cluster_options(args)))
+        from mcalflow.pipeline.plan import open_inputs, plan_run
+        from mcalflow.pipeline.report import format_summary
+        from mcalflow.pipeline.run import run_survey
+        from mcalflow.pipeline.warmup import warm_kernels
+
+        opened = open_inputs(spec)  # missing, unreadable inputs; a run directory in use
+        path, source = next(iter(opened.sources.items()))
+        warm_kernels(path, spec.config, source=source, quiet=args.no_progress)
+    except (ClusterError, *USER_ERRORS) as err:
         hold.close()
         print(f"mcalflow run: error: {err}", file=sys.stderr)
         return 2
     with hold:
         try:  # TLS settings and the scheduler checked before anything runs
-            client = hold.enter_context(dask_client(**cluster_options(args)))
+            client = starting.result()
             # layouts are checked on the workers; run-directory errors before any work
             plan = plan_run(spec, client=client, opened=opened)
         except (ClusterError, *USER_ERRORS) as err:

@@ -20,6 +20,7 @@ import logging
 import os
 import re
 import sys
+import threading
 from collections.abc import Iterator
 from typing import TYPE_CHECKING, Any
 
@@ -33,6 +34,10 @@ if TYPE_CHECKING:
 #: heap and serving allocations below 32 MiB (glibc's maximum) from it closes the gap
 #: (1.30 vs 1.22 ms) for a few hundred MiB more resident memory per worker.
 WORKER_MALLOC_ENV = {"MALLOC_TRIM_THRESHOLD_": 2**28, "MALLOC_MMAP_THRESHOLD_": 2**25}
+
+#: imported by every LocalCluster worker as it starts (Dask's ``preload``), so the ~1 s
+#: of imports happens while the driver plans, not in each worker's first task
+WORKER_PRELOAD = "mcalflow.pipeline.preload"
 
 #: host of every LocalCluster listener (scheduler, workers, nannies, dashboard)
 LOOPBACK_HOST = "127.0.0.1"
@@ -365,14 +370,77 @@ def dask_client(
             # host= puts the scheduler, nannies and workers (and their HTTP servers) on
             # loopback; the dashboard has its own address
             cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
-                                   host=LOOPBACK_HOST, dashboard_address=dashboard_address)
+                                   host=LOOPBACK_HOST, dashboard_address=dashboard_address,
+                                   preload=[WORKER_PRELOAD])
         client = Client(cluster)
     try:
         if not quiet:
-            n = len(client.scheduler_info(n_workers=-1)["workers"])
-            print(f"dask: {n} workers, dashboard {client.dashboard_link}", flush=True)
+            announce(client)
         yield client
     finally:
         client.close()
         if cluster is not None:
             cluster.close()
+
+
+def announce(client: Client) -> None:
+    """Print the workers and the dashboard address of ``client`` (one line)."""
+    n = len(client.scheduler_info(n_workers=-1)["workers"])
+    print(f"dask: {n} workers, dashboard {client.dashboard_link}", flush=True)
+
+
+class StartingClient:
+    """:func:`dask_client` started in a thread, so a LocalCluster's workers spawn (and
+    import) while the driver does other work; :meth:`result` waits for it.
+
+    A context manager: leaving it waits for the start, then closes the client and its
+    cluster. Nothing is printed until :meth:`result`, so a run refused in the meantime
+    shows only its error.
+
+    Parameters
+    ----------
+    quiet : bool
+        Do not print the dashboard line in :meth:`result`.
+    **options
+        :func:`dask_client` arguments (:func:`cluster_options`).
+    """
+
+    def __init__(self, quiet: bool = False, **options):
+        self._quiet = quiet
+        self._manager = dask_client(**options, quiet=True)
+        self._client: Client | None = None
+        self._error: BaseException | None = None
+        self._thread = threading.Thread(target=self._start, name="mcalflow-cluster-start",
+                                         daemon=True)
+        self._thread.start()
+
+    def _start(self) -> None:
+        try:
+            self._client = self._manager.__enter__()
+        except BaseException as err:  # re-raised in the caller's thread by result()
+            self._error = err
+
+    def result(self) -> Client:
+        """The client, once started.
+
+        Raises
+        ------
+        ClusterError
+            As :func:`dask_client`.
+        """
+        self._thread.join()
+        if self._error is not None:
+            raise self._error
+        if not self._quiet:
+            announce(self._client)
+            self._quiet = True
+        return self._client
+
+    def __enter__(self) -> StartingClient:
+        return self
+
+    def __exit__(self, *exc) -> bool:
+        self._thread.join()
+        if self._error is None:
+            return bool(self._manager.__exit__(*exc))
+        return False

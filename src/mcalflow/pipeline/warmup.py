@@ -17,6 +17,7 @@ import time
 from mcalflow.batch import measure_batch
 from mcalflow.config import MetacalConfig
 from mcalflow.io.inputs import open_input
+from mcalflow.metacal.engine_fourier import load_tables
 
 #: seconds before the warm-up says what it is doing: a warm cache loads in well under
 #: this, so the message appears only when kernels are really being compiled
@@ -45,6 +46,7 @@ def warm_kernels(path: str, config: MetacalConfig, start: int = 0, quiet: bool =
     float
         Seconds spent.
     """
+    load_tables()  # imports GalSim: not compiling, so not inside the timed notice
     t0 = time.perf_counter()
     done = threading.Event()
 

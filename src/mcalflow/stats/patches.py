@@ -16,7 +16,6 @@ paired/rotated galaxy share it) to ``group % K`` or to a hash-mixed patch.
 from __future__ import annotations
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 _MASK64 = np.uint64(0xFFFFFFFFFFFFFFFF)
 
@@ -93,7 +92,7 @@ def fit_patch_centers(
     centers = _kmeanspp(xyz, npatch, np.random.default_rng(seed))
     labels = None
     for _ in range(niter):
-        new = cKDTree(centers).query(xyz)[1]
+        new = _kdtree(centers).query(xyz)[1]
         if labels is not None and np.array_equal(new, labels):
             break
         labels = new
@@ -103,7 +102,7 @@ def fit_patch_centers(
         empty = norm == 0
         centers[~empty] = sums[~empty] / norm[~empty, None]
         if empty.any():  # re-seed empty clusters at the points farthest from a centre
-            dist = cKDTree(centers[~empty]).query(xyz)[0]
+            dist = _kdtree(centers[~empty]).query(xyz)[0]
             centers[empty] = xyz[np.argsort(-dist, kind="stable")[: empty.sum()]]
     c_dec = np.arcsin(np.clip(centers[:, 2], -1, 1))
     c_ra = np.arctan2(centers[:, 1], centers[:, 0]) % (2 * np.pi)
@@ -129,7 +128,7 @@ def assign_patches(ra, dec, centers: np.ndarray) -> np.ndarray:
     out = np.full(ra.shape, -1, dtype=np.int64)
     ok = np.isfinite(ra) & np.isfinite(dec)
     if ok.any():
-        out[ok] = cKDTree(np.asarray(centers)).query(radec_to_xyz(ra[ok], dec[ok]))[1]
+        out[ok] = _kdtree(np.asarray(centers)).query(radec_to_xyz(ra[ok], dec[ok]))[1]
     return out
 
 
@@ -154,3 +153,11 @@ def patches_from_groups(group, npatch: int, method: str = "hash") -> np.ndarray:
     if method == "hash":
         return (splitmix64(g.view(np.uint64)) % np.uint64(npatch)).astype(np.int64)
     raise ValueError(f"unknown method {method!r}; allowed ['hash', 'mod']")
+
+
+def _kdtree(points: np.ndarray):
+    """scipy's cKDTree of ``points``; scipy.spatial is imported on first use, since it
+    costs ~0.4 s of CPU in every worker that only sums patches it is given."""
+    from scipy.spatial import cKDTree
+
+    return cKDTree(points)

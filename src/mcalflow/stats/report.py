@@ -27,6 +27,7 @@ import numpy as np
 import xarray as xr
 
 from mcalflow.config import TYPES
+from mcalflow.stats.coords import cached_coords
 from mcalflow.stats.table import as_columns
 
 #: flag "types": object flags, the OR over types, then each metacal type
@@ -117,7 +118,8 @@ class RunReport:
             coords[f"{q}_edge"] = ((f"{q}_bin",), np.append(edges, np.inf))
         patch = cols["patch"].astype(np.int64) % npatch
         data["patch_count"] = (("patch",), np.bincount(patch, minlength=npatch).astype(np.int64))
-        return cls(xr.Dataset(data, coords=coords, attrs={"npatch": int(npatch)}))
+        return cls(xr.Dataset(data, coords=cached_coords(coords),
+                              attrs={"npatch": int(npatch)}))
 
     @property
     def dataset(self) -> xr.Dataset:

@@ -33,6 +33,7 @@ import xarray as xr
 
 from mcalflow.config import TYPES
 from mcalflow.stats.accumulate import COMP_VARS, TYPE_VARS, accumulate
+from mcalflow.stats.coords import cached_coords
 from mcalflow.stats.cuts import cut_columns, parse_cuts
 from mcalflow.stats.table import as_columns
 
@@ -119,7 +120,7 @@ class ShearSums:
         if assoc:
             coords["assoc"] = np.array(list(assoc), dtype=object)
         attrs = {"step": float(step), "format_version": FORMAT_VERSION}
-        return cls(xr.Dataset(data, coords=coords, attrs=attrs))
+        return cls(xr.Dataset(data, coords=cached_coords(coords), attrs=attrs))
 
     @classmethod
     def empty(

@@ -1,0 +1,40 @@
+"""Coordinates of the sums' Datasets, built once per layout and reused.
+
+Every catalog part makes a ShearSums and a RunReport; building their coordinates from
+scratch (pandas indexes over object arrays of cut and type labels) cost more than the
+sums themselves (~20 ms of ~30 ms per 500-object part). The labels depend only on the
+cuts, the patches and the halves, so the indexed coordinates are cached and passed to
+``xr.Dataset`` as a ready ``xr.Coordinates``.
+"""
+
+from __future__ import annotations
+
+from functools import lru_cache
+
+import numpy as np
+import xarray as xr
+
+
+def cached_coords(coords: dict) -> xr.Coordinates:
+    """``xr.Coordinates`` of ``coords`` (as ``xr.Dataset`` takes them), built once per
+    distinct content.
+
+    Parameters
+    ----------
+    coords : dict
+        ``{name: values}`` for dimension coordinates, or ``{name: (dims, values)}``;
+        values are 1-d.
+    """
+    key = []
+    for name, value in coords.items():
+        dims, values = value if isinstance(value, tuple) else ((name,), value)
+        arr = np.asarray(values)
+        key.append((name, tuple(dims), arr.dtype.str, tuple(arr.tolist())))
+    return _build(tuple(key))
+
+
+@lru_cache(maxsize=256)
+def _build(key: tuple) -> xr.Coordinates:
+    coords = {name: (dims, np.array(values, dtype=np.dtype(dtype)))
+              for name, dims, dtype, values in key}
+    return xr.Coordinates(coords)
