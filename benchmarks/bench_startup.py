@@ -1,0 +1,139 @@
+"""Fixed costs of a small run: where the README main job's run step spends its time.
+
+    python benchmarks/bench_startup.py [--sim sims/bdk] [--repeat 3]
+
+Runs, side by side in one session: ``mcalflow run SIM --paired`` end to end as a
+subprocess (wall time, warm numba cache), the same steps in this process with a time
+mark after each (imports, cluster start in the background, headers, driver warm-up,
+layout check and plan, measuring, outputs, cluster close), and the engine alone
+(``measure_batch`` on one core) on the same objects. The ideal is the measuring time at
+the engine rate on the cluster's workers; the target is a run step within 2x of it.
+The simulation is made with the README's ``mcalflow sim`` command when absent.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+
+T0 = time.perf_counter()
+
+
+def phases(sim: str, out: str, workers: int) -> tuple[list[tuple[str, float]], int]:
+    """The CLI's steps in this process, with a mark after each (seconds since start)."""
+    marks = []
+
+    def mark(name):
+        marks.append((name, time.perf_counter()))
+
+    start = time.perf_counter()
+    from mcalflow.pipeline.cluster import StartingClient
+    from mcalflow.pipeline.spec import RunSpec, load_config
+
+    mark("imports (cluster, spec)")
+    config, run = load_config(None, {})
+    spec = RunSpec(inputs=[sim], out=out, config=config, cuts=tuple(run["cuts"]),
+                   npatch=run["npatch"], batch_size=run["batch_size"], paired=True,
+                   overwrite=True)
+    with StartingClient(workers=workers, quiet=True) as starting:
+        mark("cluster start begun")
+        from mcalflow.pipeline.plan import open_inputs, plan_run
+        from mcalflow.pipeline.report import format_summary
+        from mcalflow.pipeline.run import run_survey
+        from mcalflow.pipeline.warmup import warm_kernels
+
+        mark("imports (pipeline)")
+        opened = open_inputs(spec)
+        mark("headers")
+        path, source = next(iter(opened.sources.items()))
+        warm_kernels(path, config, source=source, quiet=True)
+        mark("driver warm-up")
+        client = starting.result()
+        mark("wait for cluster")
+        plan = plan_run(spec, client=client, opened=opened)
+        mark("layout check, plan")
+        import mcalflow.pipeline.run as run_module
+
+        write = run_module.write_outputs
+
+        def timed_write(*args, **kwargs):
+            mark("measuring")
+            result = write(*args, **kwargs)
+            mark("sums.nc, figure, summary.json")
+            return result
+
+        run_module.write_outputs = timed_write
+        try:
+            result = run_survey(spec, client=client, progress=False, plan=plan)
+        finally:
+            run_module.write_outputs = write
+        format_summary(result.sums, plan.shear)
+    mark("cluster close")
+    out_marks, prev = [], start
+    for name, t in marks:
+        out_marks.append((name, t - prev))
+        prev = t
+    return out_marks, plan.n_objects
+
+
+def engine_rate(sim: str, n: int = 500) -> float:
+    """Objects/s of ``measure_batch`` on one core on the simulation's first objects."""
+    from mcalflow.batch import measure_batch
+    from mcalflow.config import MetacalConfig
+    from mcalflow.io import open_input
+    from mcalflow.pipeline.plan import resolve_inputs
+    from mcalflow.pipeline.spec import RunSpec
+
+    spec = RunSpec(inputs=[sim], out=tempfile.gettempdir(), config=MetacalConfig(),
+                   paired=True)
+    src = open_input(resolve_inputs(spec)[0][0])
+    batch = src.read_batch(0, min(n, len(src)))
+    measure_batch(batch, MetacalConfig())
+    t = time.perf_counter()
+    measure_batch(batch, MetacalConfig())
+    return len(batch) / (time.perf_counter() - t)
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--sim", default="sims/bdk")
+    p.add_argument("--workers", type=int, default=2)
+    p.add_argument("--repeat", type=int, default=3)
+    args = p.parse_args()
+    exe = os.path.join(os.path.dirname(sys.executable), "mcalflow")
+    if not os.path.exists(os.path.join(args.sim, "sim.json")):
+        subprocess.run([exe, "sim", "bdk", "--n", "1000", "--shear", "0.02", "0", "--paired",
+                        "--negate-noise", "--seed", "1", "--out", args.sim, "--overwrite",
+                        "--quiet", "--workers", "2"], check=True)
+    work = tempfile.mkdtemp(prefix="mcalflow-startup-")
+    try:
+        walls = []
+        for i in range(args.repeat + 1):  # the first warms the numba cache and the disk
+            t = time.perf_counter()
+            subprocess.run([exe, "run", args.sim, "--paired", "--out", f"{work}/cli",
+                            "--workers", str(args.workers), "--overwrite", "--no-progress"],
+                           check=True, capture_output=True)
+            if i:
+                walls.append(time.perf_counter() - t)
+        marks, n = phases(args.sim, f"{work}/inproc", args.workers)
+        rate = engine_rate(args.sim)
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+    ideal = n / (args.workers * rate)
+    print(f"{'step (in this process)':34s} seconds")
+    for name, sec in marks:
+        print(f"{name:34s} {sec:7.2f}")
+    print(f"{'total':34s} {sum(s for _, s in marks):7.2f}")
+    print(f"\n`mcalflow run` wall, warm: {' '.join(f'{w:.2f}' for w in walls)} s "
+          f"(best {min(walls):.2f})")
+    print(f"engine alone {rate:.0f} objects/s/core; {n} objects on {args.workers} workers "
+          f"ideally {ideal:.2f} s; run step / ideal = {min(walls) / ideal:.2f}")
+
+
+if __name__ == "__main__":
+    main()
