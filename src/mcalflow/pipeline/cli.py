@@ -35,11 +35,16 @@ def register(sub) -> None:
                    help="remove a previous run's catalog, sums and summary in --out first")
     p.add_argument("--dry-run", action="store_true",
                    help="print the plan (inputs, objects, parts, tasks, estimated time) only")
+    p.add_argument("--dashboard", action="store_true",
+                   help="serve the calibration dashboard during the run (needs Panel)")
+    p.add_argument("--dashboard-port", type=int, default=0, metavar="P",
+                   help="port of --dashboard on 127.0.0.1 (default: a free one)")
     p.set_defaults(func=_run)
 
     s = sub.add_parser("summarize", help="new cuts from a run's catalog, without re-measuring")
     s.add_argument("out", help="run directory")
-    s.add_argument("--cut", action="append", dest="cuts", required=True)
+    s.add_argument("--cut", action="append", dest="cuts",
+                   help="a cut (repeatable); the cuts saved in DIR/cuts.json are added")
     s.add_argument("--npatch", type=int)
     add_cluster_arguments(s)
     s.set_defaults(func=_summarize)
@@ -64,6 +69,10 @@ def _run(args: argparse.Namespace) -> int:
                        overwrite=args.overwrite)
         if args.dry_run:
             return _dry_run(spec, args)
+        if args.dashboard:  # Panel is there, or one error line before any work
+            from mcalflow.dashboard.server import require_panel
+
+            require_panel(preload=True)
         hold.enter_context(run_lock(spec.out))
         # the workers spawn and import while this process imports the pipeline, reads the
         # inputs' headers and loads its kernels (a refused run prints only its error)
@@ -85,6 +94,10 @@ def _run(args: argparse.Namespace) -> int:
             client = starting.result()
             # layouts are checked on the workers; run-directory errors before any work
             plan = plan_run(spec, client=client, opened=opened)
+            if args.dashboard:  # beside the Dask dashboard; stops with the run
+                from mcalflow.dashboard.cli import serve_run
+
+                hold.callback(serve_run(spec.out, client, args.dashboard_port).stop)
         except (ClusterError, *USER_ERRORS) as err:
             print(f"mcalflow run: error: {err}", file=sys.stderr)
             return 2
@@ -110,7 +123,7 @@ def _dry_run(spec, args: argparse.Namespace) -> int:
     seconds = time.perf_counter() - t0
     first = plan.inputs[0]
     rate = measure_rate(first.path, spec.config, source=first.source)
-    workers = args.workers if args.scheduler is None else None
+    workers = None if args.scheduler or getattr(args, "cluster_file", None) else args.workers
     print(f"inputs   {len(plan.inputs)}\nobjects  {plan.n_objects}\nparts    {plan.n_parts} "
           f"(batch size {spec.batch_size})\ntasks    {len(plan.tasks)} measuring tasks "
           f"(up to {partition_size(plan.n_parts)} parts each)\npatches  {plan.patches}\n"
@@ -136,10 +149,15 @@ def _summarize(args: argparse.Namespace) -> int:
     from mcalflow.pipeline.cluster import ClusterError, cluster_options, dask_client
     from mcalflow.pipeline.report import format_summary
     from mcalflow.pipeline.run import summarize_catalog
+    from mcalflow.pipeline.saved_cuts import CUTS_JSON, load_saved_cuts
     from mcalflow.pipeline.spec import load_run
     from mcalflow.stats.cuts import check_cuts
 
     try:
+        saved = load_saved_cuts(args.out)  # cuts saved from the dashboard
+        args.cuts = list(dict.fromkeys(c.strip() for c in [*(args.cuts or []), *saved]))
+        if not args.cuts:
+            raise ValueError(f"no cuts: give --cut EXPR (none saved in {args.out}/{CUTS_JSON})")
         check_cuts(args.cuts)
         n_rows = sum(load_run(args.out)["sizes"].values())
         options = cluster_options(args)
@@ -155,6 +173,8 @@ def _summarize(args: argparse.Namespace) -> int:
     except (ClusterError, *USER_ERRORS) as err:
         print(f"mcalflow summarize: error: {err}", file=sys.stderr)
         return 2
+    if saved:
+        print(f"saved cuts ({args.out}/{CUTS_JSON}): " + "; ".join(saved))
     print(format_summary(sums, shear))
     print(f"summarized {n_rows} objects of {args.out} in {seconds:.1f} s "
           f"({n_rows / max(seconds, 1e-9):.0f} objects/s)")

@@ -27,6 +27,8 @@ from typing import TYPE_CHECKING, Any
 if TYPE_CHECKING:
     from distributed import Client, Security
 
+    from mcalflow.pipeline.jobqueue import JobQueueConfig
+
 #: glibc malloc settings for worker processes. Dask's nanny starts workers with
 #: MALLOC_TRIM_THRESHOLD_=65536, so every freed temporary above 64 KiB goes back to the
 #: OS and the next batch page-faults it in again: measured 0.3-0.5 ms of system time per
@@ -140,7 +142,7 @@ def dashboard_warning(address: str) -> str | None:
 
 
 def add_cluster_arguments(parser: argparse.ArgumentParser) -> None:
-    """Add ``--workers | --scheduler``, ``--dashboard-address`` and ``--tls-*`` to a parser.
+    """Add ``--workers | --scheduler | --cluster``, ``--dashboard-address``, ``--tls-*``.
 
     :func:`cluster_options` turns the parsed values into :func:`dask_client` arguments.
     """
@@ -150,6 +152,10 @@ def add_cluster_arguments(parser: argparse.ArgumentParser) -> None:
     where.add_argument("--scheduler", metavar="ADDRESS",
                        help="address of an existing scheduler: tcp://host:port, or "
                             "tls://host:port with certificates (--tls-* or Dask's config)")
+    where.add_argument("--cluster", metavar="YAML", dest="cluster_file",
+                       help="a SLURM or PBS cluster started for the run with dask-jobqueue "
+                            "(kind: slurm|pbs and its keyword arguments, e.g. "
+                            "deploy/slurm/cluster.yaml)")
     parser.add_argument("--dashboard-address", metavar="HOST:PORT", type=host_port,
                         help=f"where the LocalCluster dashboard listens (default "
                              f"{DEFAULT_DASHBOARD}: loopback, a free port; it has no "
@@ -175,18 +181,26 @@ def cluster_options(args: argparse.Namespace) -> dict[str, Any]:
     Returns
     -------
     dict
-        ``workers`` and ``dashboard_address`` for a LocalCluster, or ``scheduler`` and
-        ``security`` (None: Dask's configuration) for an existing scheduler.
+        ``workers`` and ``dashboard_address`` for a LocalCluster, ``scheduler`` and
+        ``security`` (None: Dask's configuration) for an existing scheduler, or
+        ``jobqueue`` (the checked ``--cluster`` file) for a SLURM/PBS cluster.
 
     Raises
     ------
     ClusterConfigError
-        TLS options without a ``tls://`` scheduler, or ``--dashboard-address`` with one
-        (its dashboard is set where it is started).
+        TLS options without a ``tls://`` scheduler, ``--dashboard-address`` with one
+        (its dashboard is set where it is started), or an invalid ``--cluster`` file.
     """
     tls = {"tls_ca_file": args.tls_ca_file, "tls_client_cert": args.tls_cert,
            "tls_client_key": args.tls_key}
     given = any(tls.values())
+    if getattr(args, "cluster_file", None):
+        if given or args.dashboard_address:
+            raise ClusterConfigError("--tls-* and --dashboard-address do not apply to "
+                                     "--cluster: set tls: and scheduler_options: in its file")
+        from mcalflow.pipeline.jobqueue import load_cluster_config
+
+        return {"jobqueue": load_cluster_config(args.cluster_file)}
     if args.scheduler is None:
         if given:
             raise ClusterConfigError("--tls-ca-file, --tls-cert and --tls-key are for a "
@@ -306,6 +320,7 @@ def dask_client(
     quiet: bool = False,
     security: Security | None = None,
     connect_timeout: float = CONNECT_TIMEOUT,
+    jobqueue: JobQueueConfig | None = None,
 ) -> Iterator[Client]:
     """A distributed Client, printing the dashboard URL.
 
@@ -330,6 +345,9 @@ def dask_client(
         ``distributed.comm.tls.*`` from Dask's configuration.
     connect_timeout : float
         Seconds for ``scheduler`` to answer (:data:`CONNECT_TIMEOUT`).
+    jobqueue : JobQueueConfig, optional
+        Start a SLURM/PBS cluster of this ``--cluster`` file instead
+        (:func:`mcalflow.pipeline.jobqueue.start_cluster`); its jobs are cancelled on exit.
 
     Yields
     ------
@@ -347,7 +365,16 @@ def dask_client(
     import dask
     from distributed import Client, LocalCluster, Security
 
-    if scheduler:
+    if jobqueue is not None:
+        from mcalflow.pipeline.jobqueue import start_cluster
+
+        cluster = start_cluster(jobqueue)  # says what it submitted, even when quiet
+        try:
+            client = Client(cluster)
+        except BaseException:
+            cluster.close()
+            raise
+    elif scheduler:
         security = Security() if security is None else security
         _check_security(scheduler, security)
         _probe_scheduler(scheduler, security, connect_timeout)

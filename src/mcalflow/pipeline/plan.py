@@ -29,6 +29,7 @@ from mcalflow.pipeline.graph import (
     config_key,
     plan_tasks,
 )
+from mcalflow.pipeline.live import PROGRESS_FILE
 from mcalflow.pipeline.spec import RUN_JSON, RunSpec, check_same_run, write_run_json
 from mcalflow.stats.patches import fit_patch_centers, sample_positions
 
@@ -335,16 +336,18 @@ def _fingerprint(path: str, source) -> dict:
 
 
 def clear_run(out: str) -> None:
-    """Remove what a previous run wrote in ``out`` (catalog parts, sums, summary, run.json).
+    """Remove what a previous run wrote in ``out`` (catalog parts, sums, summary, live
+    progress, run.json).
 
-    Only mcalflow's own outputs are removed; anything else in the directory is kept.
+    Only mcalflow's own outputs are removed; anything else in the directory is kept,
+    including the cuts a user saved from the dashboard (``cuts.json``).
     """
     catalog_dir = os.path.join(out, "catalog")
     if os.path.isdir(catalog_dir):
         for name in os.listdir(catalog_dir):
             if name.endswith(".parquet") or name.endswith(".tmp"):
                 os.remove(os.path.join(catalog_dir, name))
-    for name in (RUN_JSON, "sums.nc", "summary.json", "summary.png"):
+    for name in (RUN_JSON, "sums.nc", "summary.json", "summary.png", PROGRESS_FILE):
         path = os.path.join(out, name)
         if os.path.exists(path):
             os.remove(path)

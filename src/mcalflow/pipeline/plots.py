@@ -11,15 +11,12 @@ from __future__ import annotations
 import os
 import textwrap
 
-import matplotlib
+import numpy as np
+from matplotlib.figure import Figure
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-
-from mcalflow.stats.bias import paired_mc  # noqa: E402
-from mcalflow.stats.report import RunReport  # noqa: E402
-from mcalflow.stats.sums import ShearSums  # noqa: E402
+from mcalflow.stats.bias import paired_mc
+from mcalflow.stats.report import RunReport
+from mcalflow.stats.sums import ShearSums
 
 
 def plot_run(out: str, sums: ShearSums, report: RunReport, shear=None) -> str:
@@ -36,7 +33,10 @@ def plot_run(out: str, sums: ShearSums, report: RunReport, shear=None) -> str:
     shear : (float, float), optional
         True shear of the plus half for paired runs.
     """
-    fig, axes = plt.subplots(1, 3, figsize=(15, 4.2), width_ratios=(1, 1, 1.2))
+    # a Figure of its own, not pyplot: the process's backend (a notebook's inline one,
+    # say) is left alone, and nothing is registered with pyplot's figure manager
+    fig = Figure(figsize=(15, 4.2), layout="tight")
+    axes = fig.subplots(1, 3, width_ratios=(1, 1, 1.2))
 
     edges, counts = report.histogram("s2n")
     if counts.any():
@@ -75,8 +75,6 @@ def plot_run(out: str, sums: ShearSums, report: RunReport, shear=None) -> str:
     ax.set_yticks(y, [textwrap.fill(c, 22) for c in cuts], fontsize=7)
     ax.set_ylim(-0.6, len(cuts) - 0.4)
     ax.legend()
-    fig.tight_layout()
     path = os.path.join(out, "summary.png")
     fig.savefig(path, dpi=100)
-    plt.close(fig)
     return path

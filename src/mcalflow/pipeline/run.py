@@ -12,6 +12,7 @@ import time
 from dataclasses import dataclass
 
 from mcalflow.pipeline.graph import SumsSpec, build_graph, compute, plan_tasks
+from mcalflow.pipeline.live import compute_live
 from mcalflow.pipeline.lock import run_lock
 from mcalflow.pipeline.plan import RunPlan, plan_run
 from mcalflow.pipeline.report import summarize_sums, write_outputs
@@ -79,8 +80,8 @@ def _run_locked(spec: RunSpec, plan: RunPlan, client, progress: bool) -> RunResu
         first = plan.inputs[0]
         warm = warm_kernels(first.path, spec.config, source=first.source, quiet=not progress)
     t0 = time.perf_counter()
-    graph = build_graph(plan.tasks, plan.layout, spec.config, sums_spec)
-    totals = compute(graph, client, progress)
+    # per-task totals land in DIR/progress.npz as they come (mcalflow.pipeline.live)
+    totals = compute_live(plan, spec.config, sums_spec, spec.out, client, progress)
     elapsed = time.perf_counter() - t0
     summary = summarize_sums(totals.sums, plan.shear)
     counts = totals.report.count_parts()
