@@ -19,7 +19,10 @@ driver's seconds, the layout-check wave's seconds, and the driver's peak RSS.
 (the inputs are symbolic links to one tiled MEDS file of 1e4 objects, so disk stays
 small; ids repeat across links, which the pipeline does not mind) against the engine
 alone (``measure_batch`` in this process, one core) in the same run: objects/s,
-efficiency = rate / (2 x engine rate), driver peak RSS, tasks. Each finished row is
+efficiency = rate / (2 x engine rate), driver peak RSS, tasks, and the CPU seconds per
+object of the workers and of the driver against the engine's (CPU efficiency = engine
+CPU / (workers + driver CPU) per object: what the pipeline costs beyond measuring,
+readable on a shared machine where wall-clock rates are not). Each finished row is
 appended to ``--results`` so an interrupted run resumes where it stopped.
 """
 
@@ -179,18 +182,23 @@ def _throughput_child(n_links: int, work: str) -> dict:
     out = tempfile.mkdtemp(dir=work, prefix="run-")
     spec = RunSpec(inputs=inputs, out=out, config=MetacalConfig(seed=2), batch_size=500)
     with dask_client(workers=2, quiet=True) as client:
-        t0 = time.perf_counter()
-        plan = plan_run(spec)
+        worker_cpu0 = sum(client.run(time.process_time).values())
+        t0, cpu0 = time.perf_counter(), time.process_time()
+        plan = plan_run(spec, client=client)
         result = run_survey(spec, client=client, progress=False, plan=plan)
-        seconds = time.perf_counter() - t0
+        seconds, driver_cpu = time.perf_counter() - t0, time.process_time() - cpu0
+        worker_cpu = sum(client.run(time.process_time).values()) - worker_cpu0
     rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     return {"objects": plan.n_objects, "tasks": len(plan.tasks), "seconds": seconds,
             "rate": plan.n_objects / seconds, "peak_rss_mb": rss,
+            "worker_cpu_ms": 1e3 * worker_cpu / plan.n_objects,
+            "driver_cpu_ms": 1e3 * driver_cpu / plan.n_objects,
             "flagged": result.summary["flag_counts"]["flagged"]}
 
 
-def engine_rate(path: str, n: int = 1000, batch: int = 500, repeats: int = 3) -> float:
-    """Objects/s of ``measure_batch`` in this process on one core (best of ``repeats``)."""
+def engine_rate(path: str, n: int = 1000, batch: int = 500, repeats: int = 3) -> tuple:
+    """Objects/s of ``measure_batch`` in this process on one core (best of ``repeats``),
+    and its CPU milliseconds per object (best of ``repeats``)."""
     from mcalflow.batch import measure_batch
     from mcalflow.config import MetacalConfig
     from mcalflow.io import MEDSFile
@@ -198,13 +206,14 @@ def engine_rate(path: str, n: int = 1000, batch: int = 500, repeats: int = 3) ->
     src, cfg = MEDSFile(path), MetacalConfig(seed=2)
     batches = [src.read_batch(s, min(n, s + batch)) for s in range(0, n, batch)]
     measure_batch(batches[0], cfg)  # compile / load kernels
-    best = np.inf
+    best = best_cpu = np.inf
     for _ in range(repeats):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         for b in batches:
             measure_batch(b, cfg)
         best = min(best, time.perf_counter() - t0)
-    return n / best
+        best_cpu = min(best_cpu, time.process_time() - c0)
+    return n / best, 1e3 * best_cpu / n
 
 
 def throughput_table(max_n: float, work: str, results: str) -> None:
@@ -229,22 +238,28 @@ def throughput_table(max_n: float, work: str, results: str) -> None:
             link = os.path.join(links, f"in{i:04d}.fits")
             if not os.path.exists(link):
                 os.symlink(base, link)
-        single = engine_rate(base)
+        single, single_cpu = engine_rate(base)
         code = f"import sys, json; sys.path.insert(0, {HERE!r}); import bench_scale as b; " \
                f"print(json.dumps(b._throughput_child({n_links}, {work!r})))"
         out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                              check=True).stdout
         row = json.loads(out.strip().splitlines()[-1])
-        row.update(engine_rate=single, efficiency=row["rate"] / (2 * single))
+        row.update(engine_rate=single, efficiency=row["rate"] / (2 * single),
+                   engine_cpu_ms=single_cpu,
+                   cpu_efficiency=single_cpu / (row["worker_cpu_ms"] + row["driver_cpu_ms"]))
         with open(results, "a") as fh:
             fh.write(json.dumps(row) + "\n")
         print(_fmt_tp(row), flush=True)
 
 
 def _fmt_tp(r: dict) -> str:
+    cpu = (f"  CPU ms/object: workers {r['worker_cpu_ms']:.3f} driver {r['driver_cpu_ms']:.3f} "
+           f"engine {r['engine_cpu_ms']:.3f} (CPU efficiency {r['cpu_efficiency']:.2f})"
+           if "cpu_efficiency" in r else "")
     return (f"{r['objects']:>9.0e} objects {r['tasks']:>5} tasks  {r['seconds']:8.1f} s  "
             f"{r['rate']:7.0f} obj/s  engine alone {r['engine_rate']:6.0f} obj/s/core  "
-            f"efficiency {r['efficiency']:.2f}  driver peak RSS {r['peak_rss_mb']:6.0f} MB")
+            f"efficiency {r['efficiency']:.2f}  driver peak RSS {r['peak_rss_mb']:6.0f} MB"
+            + cpu)
 
 
 def main() -> None:

@@ -36,7 +36,7 @@ import numpy as np
 
 from mcalflow import MetacalConfig, StampBatch, measure_batch
 from mcalflow.demo import PIXEL_SCALE, simulate_exponentials
-from mcalflow.measure.flags import flagstr
+from mcalflow.flags import flagstr
 from mcalflow.metacal import get_metacal
 from mcalflow.stats import ShearSums
 

@@ -7,8 +7,8 @@ import pytest
 from simple_sims import ring_batch
 
 from mcalflow import MetacalConfig, StampBatch, StampError, measure_batch
+from mcalflow import flags as F
 from mcalflow.config import TYPES
-from mcalflow.measure import flags as F
 
 
 def _bad_batch():

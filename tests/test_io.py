@@ -10,6 +10,7 @@ import numpy as np
 import pyarrow as pa
 import pytest
 
+from mcalflow import flags as F
 from mcalflow.io import (
     InMemoryStamps,
     InputError,
@@ -25,7 +26,6 @@ from mcalflow.io import (
     write_part,
     write_zarr,
 )
-from mcalflow.measure import flags as F
 from mcalflow.schema import catalog_schema
 from mcalflow.stamps import StampBatch
 

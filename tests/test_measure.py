@@ -11,8 +11,8 @@ import math
 import numpy as np
 import pytest
 
+from mcalflow import flags as F
 from mcalflow.measure import admom, fit_gauss, render_gauss, wmom
-from mcalflow.measure import flags as F
 from mcalflow.measure.model import model_flux_s2n
 
 SCALE = 0.263

@@ -17,9 +17,9 @@ import pytest
 from simple_sims import PSF, ring_batch, shear_and_response
 
 from mcalflow import MetacalConfig, measure_batch
+from mcalflow import flags as F
 from mcalflow.config import TYPES
 from mcalflow.io import MEDSError, MEDSFile, open_input
-from mcalflow.measure import flags as F
 from mcalflow.metacal.wcs import galsim_wcs
 
 G = 0.02

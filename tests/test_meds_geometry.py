@@ -26,9 +26,9 @@ from meds_corrupt import (
 )
 
 from mcalflow import MetacalConfig, StampBatch, StampError, measure_batch
+from mcalflow import flags as F
 from mcalflow.io import InputError, MEDSError, MEDSFile, open_input, write_meds
 from mcalflow.io import meds_layout as L
-from mcalflow.measure import flags as F
 from mcalflow.stamps import pixel_jacobian
 
 N, K, STAMP, PSF = 8, 3, 24, 15

@@ -13,10 +13,10 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
+from mcalflow import flags as F
 from mcalflow.config import MetacalConfig
 from mcalflow.demo import simulate_exponentials
 from mcalflow.io import MEDSError, list_parts, read_catalog, write_meds
-from mcalflow.measure import flags as F
 from mcalflow.pipeline import RunSpec, run_survey, summarize_catalog
 from mcalflow.pipeline.cluster import dask_client
 from mcalflow.pipeline.graph import SumsSpec, plan_parts, run_part
@@ -291,10 +291,10 @@ def test_run_yaml_errors_are_clear(tmp_path):
 
     bad = tmp_path / "run.yaml"
     bad.write_text("kernel: fitgauss\nkernal: gauss\n")
-    with pytest.raises(ValueError, match="unknown metacal config keys \\['kernal'\\]"):
+    with pytest.raises(ValueError, match="unknown metacal config keys \\(got \\['kernal'\\]"):
         load_config(str(bad), {})
     bad.write_text("estimator: ml\n")
-    with pytest.raises(ValueError, match="unknown estimator 'ml'"):
+    with pytest.raises(ValueError, match="unknown estimator \\(got 'ml'; allowed"):
         load_config(str(bad), {})
     good = tmp_path / "good.yaml"
     good.write_text("kernel: symmetrize\nnpatch: 7\ncuts: 's2n > 5'\n")

@@ -311,7 +311,7 @@ def test_corrupt_files_through_the_command(tmp_path, capsys):
     one bad object in an accepted file is one flagged row and every object has its row."""
     from meds_corrupt import set_card, set_column, small_batch
 
-    from mcalflow.measure import flags as F
+    from mcalflow import flags as F
 
     batch = small_batch(8)
     cases = {

@@ -175,3 +175,18 @@ def test_bad_layout_found_on_a_worker_is_one_error_line(meds_path, tmp_path, cap
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and err.startswith(f"mcalflow run: error: {bad}: ")
     assert not (out / "run.json").exists() and not (out / "catalog").exists()
+
+
+def test_mcalflow_run_in_a_fresh_process(meds_path, tmp_path):
+    """The command as users type it, in a new interpreter (nothing imported beforehand):
+    the cluster starts in a thread while the driver works, which must not race imports."""
+    import subprocess
+    import sys
+
+    out = tmp_path / "fresh"
+    proc = subprocess.run([sys.executable, "-m", "mcalflow.cli", "run", meds_path, "--out",
+                           str(out), "--workers", "2", "--no-progress", "--batch-size", "8"],
+                          capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "dask: 2 workers, dashboard http://127.0.0.1:" in proc.stdout
+    assert (out / "summary.json").exists() and len(list_parts(str(out / "catalog"))) == 5

@@ -188,3 +188,19 @@ def test_size_independent_of_rows():
     small = ShearSums.from_table(_cat(n=100), CUTS, patch="patch", npatch=50)
     big = ShearSums.from_table(_cat(n=20000), CUTS, patch="patch", npatch=50)
     assert small.nbytes == big.nbytes
+
+
+def test_adding_sums_of_one_layout_equals_the_aligned_sum():
+    """The fast path (same coordinates: add the arrays) gives the numbers of xr.align + +."""
+    import xarray as xr
+
+    from mcalflow.stats.synthetic import synthetic_catalog
+
+    kw = dict(cuts=["s2n > 10", "all"], patch=np.arange(500) % 7, npatch=7, step=0.01,
+              half="plus")
+    a = ShearSums.from_table(synthetic_catalog(500, seed=1), **kw)
+    b = ShearSums.from_table(synthetic_catalog(500, seed=2), **kw)
+    x, y = xr.align(a.dataset, b.dataset, join="outer", fill_value=0)
+    ref = (x + y).sortby("patch")
+    ref.attrs = dict(a.dataset.attrs)
+    assert (a + b).dataset.identical(ref)

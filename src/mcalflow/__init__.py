@@ -7,7 +7,7 @@ imported lazily so ``import mcalflow.stats`` does not pull in GalSim and numba.
 
 from __future__ import annotations
 
-import importlib
+from mcalflow._lazy import lazy_getattr
 
 __all__ = ["StampBatch", "StampError", "MetacalConfig", "measure_batch", "TYPES"]
 __version__ = "0.1.0"
@@ -21,7 +21,4 @@ _WHERE = {
 }
 
 
-def __getattr__(name: str):
-    if name in _WHERE:
-        return getattr(importlib.import_module(_WHERE[name]), name)
-    raise AttributeError(f"module 'mcalflow' has no attribute {name!r}")
+__getattr__ = lazy_getattr(__name__, _WHERE)

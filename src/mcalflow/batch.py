@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pyarrow as pa
 
+from mcalflow import flags as F
 from mcalflow.config import TYPES, MetacalConfig
-from mcalflow.measure import flags as F
 from mcalflow.measure.dispatch import run_estimator
 from mcalflow.metacal import MetacalImages, get_metacal
 from mcalflow.schema import catalog_schema, column_name

@@ -15,6 +15,7 @@ COMMAND_MODULES = (
     "mcalflow.demo",
     "mcalflow.sims.cli",
     "mcalflow.pipeline.cli",
+    "mcalflow.pipeline.validate",
     "mcalflow.dashboard.cli",
 )
 

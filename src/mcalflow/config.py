@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from dataclasses import asdict, dataclass, fields
 
+from mcalflow.errors import McalflowValueError
+
 TYPES = ("noshear", "1p", "1m", "2p", "2m")
 KERNELS = ("fitgauss", "symmetrize", "gauss")
 ESTIMATORS = ("am", "wmom", "gauss")
@@ -67,9 +69,9 @@ class MetacalConfig:
         for t in self.types:
             _check("type", t, TYPES)
         if not 0 < self.step < 0.5:
-            raise ValueError(f"step must be in (0, 0.5) (got {self.step!r})")
+            raise McalflowValueError("step must be in (0, 0.5)", self.step)
         if not 0 <= self.max_mfrac <= 1:
-            raise ValueError(f"max_mfrac must be in [0, 1] (got {self.max_mfrac!r})")
+            raise McalflowValueError("max_mfrac must be in [0, 1]", self.max_mfrac)
 
     def to_dict(self) -> dict:
         """Plain-JSON form (tuples become lists)."""
@@ -83,12 +85,11 @@ class MetacalConfig:
         names = {f.name for f in fields(cls)}
         unknown = set(d) - names
         if unknown:
-            raise ValueError(
-                f"unknown metacal config keys {sorted(unknown)}; allowed {sorted(names)}"
-            )
+            raise McalflowValueError("unknown metacal config keys", sorted(unknown),
+                                     sorted(names))
         return cls(**d)
 
 
 def _check(what: str, value, allowed) -> None:
     if value not in allowed:
-        raise ValueError(f"unknown {what} {value!r}; allowed {list(allowed)}")
+        raise McalflowValueError(f"unknown {what}", value, list(allowed))

@@ -17,7 +17,7 @@ OBJECT_COLUMNS: dict[str, tuple[pa.DataType, str]] = {
     "ra": (pa.float64(), "right ascension [deg] (NaN if unknown)"),
     "dec": (pa.float64(), "declination [deg] (NaN if unknown)"),
     "patch": (pa.int64(), "jackknife patch / group index (-1 if unset)"),
-    "flags": (pa.int64(), "object-level flag bits (input, PSF, metacal); see measure.flags"),
+    "flags": (pa.int64(), "object-level flag bits (input, PSF, metacal); see mcalflow.flags"),
     "mfrac": (pa.float64(), "fraction of stamp pixels replaced by the Gaussian model"),
     "psf_T": (pa.float64(), "adaptive-moments T = Irr + Icc of the PSF image [arcsec^2]"),
     "psf_e1": (pa.float64(), "PSF distortion e1 = (Icc - Irr) / T"),

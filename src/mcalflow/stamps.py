@@ -14,7 +14,8 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from mcalflow.measure import flags as F
+from mcalflow import flags as F
+from mcalflow.errors import StampError
 
 DEFAULT_PIXEL_SCALE = 0.263  # arcsec / pixel (DECam)
 #: smallest stamp side the engines handle (readers pad smaller stamps to it)
@@ -58,19 +59,6 @@ def bad_jacobians(jacobian: np.ndarray) -> np.ndarray:
     return ~ok
 
 
-class StampError(ValueError):
-    """Bad stamp input; carries the offending value and what was allowed."""
-
-    def __init__(self, msg: str, value=None, allowed=None):
-        self.value = value
-        self.allowed = allowed
-        full = msg
-        if value is not None:
-            full += f" (got {value!r}"
-            full += f"; allowed {allowed!r})" if allowed is not None else ")"
-        super().__init__(full)
-
-
 @dataclass(frozen=True, eq=False)
 class StampBatch:
     """A batch of N image cutouts with their weights, PSFs and local WCS.
@@ -96,7 +84,7 @@ class StampBatch:
     patch : ndarray (N,) int64 or None
         Jackknife patch / group index.
     input_flags : ndarray (N,) int64
-        Bits from :mod:`mcalflow.measure.flags` found during validation.
+        Bits from :mod:`mcalflow.flags` found during validation.
     """
 
     image: np.ndarray

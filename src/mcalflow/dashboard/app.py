@@ -32,7 +32,7 @@ from mcalflow.dashboard.tables import (
     mc_table,
     progress_html,
 )
-from mcalflow.stats.cuts import CutError
+from mcalflow.errors import CutError
 
 CSS = """
 :host { font-family: system-ui, -apple-system, "Segoe UI", sans-serif; font-size: 13px; }

@@ -6,6 +6,7 @@ import argparse
 import os
 import sys
 
+from mcalflow.errors import InputNotFoundError, McalflowValueError
 from mcalflow.pipeline.cluster import add_cluster_arguments
 
 #: port of `mcalflow dashboard` (Bokeh's usual one); `run --dashboard` picks a free one
@@ -33,14 +34,15 @@ def register(sub) -> None:
 
 
 def _dashboard(args: argparse.Namespace) -> int:
-    from mcalflow.dashboard.server import DashboardError, require_panel
-    from mcalflow.pipeline.cluster import ClusterError, cluster_options
+    from mcalflow.dashboard.server import require_panel
+    from mcalflow.pipeline.cli import USER_ERRORS
+    from mcalflow.pipeline.cluster import cluster_options
 
     try:
         if not os.path.isdir(args.out):
-            raise FileNotFoundError(f"run directory {args.out} not found")
+            raise InputNotFoundError(f"run directory {args.out} not found")
         if not 0 <= args.port <= 65535:
-            raise ValueError(f"--port must be in 0-65535 (got {args.port})")
+            raise McalflowValueError(f"--port must be in 0-65535 (got {args.port})")
         require_panel()
         options = cluster_options(args)
         from mcalflow.dashboard.app import Dashboard
@@ -50,7 +52,7 @@ def _dashboard(args: argparse.Namespace) -> int:
         app = Dashboard(args.out, ClientProvider(options=options))
         server = DashboardServer(app, args.address, args.port, args.allow_origin)
         server.serve_forever()
-    except (ClusterError, DashboardError, ValueError, OSError) as err:
+    except USER_ERRORS as err:
         print(f"mcalflow dashboard: error: {err}", file=sys.stderr)
         return 2
     return 0

@@ -23,10 +23,11 @@ from dataclasses import dataclass
 
 import xarray as xr
 
+from mcalflow.errors import CutError
 from mcalflow.io.catalog import write_bytes_atomic
 from mcalflow.pipeline.live import run_key
 from mcalflow.pipeline.saved_cuts import load_saved_cuts, save_cuts
-from mcalflow.stats.cuts import CutError, check_cuts
+from mcalflow.stats.cuts import check_cuts
 from mcalflow.stats.sums import ShearSums
 
 #: sums of the saved cuts, beside cuts.json

@@ -17,13 +17,11 @@ import sys
 import threading
 import time
 
+from mcalflow.errors import DashboardError
+
 #: what to install when Panel is missing
 INSTALL_HINT = "pip install 'mcalflow[dashboard]' (or: pip install panel)"
 TITLE = "mcalflow dashboard"
-
-
-class DashboardError(RuntimeError):
-    """The dashboard cannot be served (Panel missing, address in use); one line."""
 
 
 def require_panel(preload: bool = False) -> None:

@@ -16,7 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 import pandas as pd
 
-from mcalflow.measure.flags import FLAG_NAMES
+from mcalflow.flags import FLAG_NAMES
 from mcalflow.pipeline.report import summarize_sums
 from mcalflow.stats.report import FTYPES, RunReport
 from mcalflow.stats.sums import ShearSums

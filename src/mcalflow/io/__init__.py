@@ -5,8 +5,8 @@ Every stamp reader follows :class:`StampSource` (``name``, ``len``,
 Dask tasks each open and read their own slice.
 """
 
+from mcalflow.errors import InputError, MEDSError, ZarrStoreError
 from mcalflow.io.catalog import list_parts, part_name, read_catalog, write_part
-from mcalflow.io.errors import InputError, MEDSError, ZarrStoreError
 from mcalflow.io.inputs import InMemoryStamps, expand_inputs, open_input
 from mcalflow.io.meds import MEDSFile
 from mcalflow.io.meds_write import MEDSWriter, write_meds

@@ -11,6 +11,7 @@ from collections.abc import Callable, Iterable
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from mcalflow.errors import InputNotFoundError, McalflowValueError
 from mcalflow.io.protocol import input_stem
 from mcalflow.schema import catalog_schema
 
@@ -184,7 +185,7 @@ def list_parts(directory: str | os.PathLike) -> list[str]:
     """Catalog parts in ``directory``, sorted by name (hidden temp files excluded)."""
     directory = os.fspath(directory)
     if not os.path.isdir(directory):
-        raise FileNotFoundError(f"catalog directory not found: {directory}")
+        raise InputNotFoundError(f"catalog directory not found: {directory}")
     names = sorted(
         n for n in os.listdir(directory) if n.endswith(PART_SUFFIX) and not n.startswith(".")
     )
@@ -217,12 +218,12 @@ def read_catalog(
         paths = sorted((os.fspath(p) for p in dir_or_paths), key=lambda p: (os.path.basename(p), p))
         for p in paths:
             if not os.path.exists(p):
-                raise FileNotFoundError(f"catalog part not found: {p}")
+                raise InputNotFoundError(f"catalog part not found: {p}")
     schema = catalog_schema()
     if columns is not None:
         unknown = [c for c in columns if c not in schema.names]
         if unknown:
-            raise ValueError(f"unknown catalog column(s) {unknown}")
+            raise McalflowValueError("unknown catalog column(s)", unknown)
         schema = pa.schema([schema.field(c) for c in columns])
     tables = [pq.read_table(p, columns=schema.names).cast(schema) for p in paths]
     if not tables:

@@ -68,7 +68,16 @@ def token(fp: dict) -> str:
 
 
 def describe_change(old: dict, new: dict) -> str:
-    """What differs between two fingerprints, in words (``"size 10 -> 12 bytes, ..."``)."""
+    """What differs between two fingerprints, in words (``"size 10 -> 12 bytes, ..."``).
+
+    Fingerprints that carry a ``description`` (a source described by its parameters, such
+    as a streamed simulation) are compared by its entries (``"seed 1 -> 2"``).
+    """
+    old_d, new_d = old.get("description"), new.get("description")
+    if isinstance(old_d, dict) and isinstance(new_d, dict):
+        keys = sorted(k for k in old_d.keys() | new_d.keys() if old_d.get(k) != new_d.get(k))
+        if keys:
+            return ", ".join(f"{k} {old_d.get(k)!r} -> {new_d.get(k)!r}" for k in keys)
     changes = []
     if old.get("size") != new.get("size"):
         changes.append(f"size {old.get('size')} -> {new.get('size')} bytes")

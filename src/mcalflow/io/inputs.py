@@ -8,7 +8,7 @@ from collections.abc import Iterable
 
 import numpy as np
 
-from mcalflow.io.errors import InputError
+from mcalflow.errors import InputError, InputNotFoundError
 from mcalflow.io.meds import MEDSFile
 from mcalflow.io.protocol import StampSource, check_range
 from mcalflow.io.zarr_store import ZarrStamps
@@ -99,12 +99,12 @@ def expand_inputs(paths: str | os.PathLike | Iterable[str | os.PathLike]) -> lis
         if _GLOB_CHARS & set(item):
             matches = glob.glob(item)
             if not matches:
-                raise FileNotFoundError(f"input pattern matched no files: {item}")
+                raise InputNotFoundError(f"input pattern matched no files: {item}")
             found.update(os.path.normpath(m) for m in matches)
         elif os.path.exists(item):
             found.add(os.path.normpath(item))
         else:
-            raise FileNotFoundError(f"input not found: {item}")
+            raise InputNotFoundError(f"input not found: {item}")
     return sorted(found)
 
 
@@ -136,7 +136,7 @@ def open_input(path: str | os.PathLike | StampSource,
         return path
     path = os.fspath(path)
     if not os.path.exists(path):
-        raise FileNotFoundError(f"input not found: {path}")
+        raise InputNotFoundError(f"input not found: {path}")
     if os.path.isdir(path):
         if any(os.path.exists(os.path.join(path, m)) for m in _ZARR_MARKERS):
             return ZarrStamps(path)

@@ -24,11 +24,11 @@ from dataclasses import dataclass, replace
 import fitsio
 import numpy as np
 
+from mcalflow import flags as F
+from mcalflow.errors import InputNotFoundError, MEDSError
 from mcalflow.io import meds_layout as L
 from mcalflow.io.assemble import batch_from_stored
-from mcalflow.io.errors import MEDSError
 from mcalflow.io.protocol import check_range, input_stem
-from mcalflow.measure import flags as F
 from mcalflow.stamps import MIN_STAMP, StampBatch, bad_jacobians, pixel_jacobian
 
 _FITS_BLOCK = 2880
@@ -375,7 +375,7 @@ def _validate(path: str, layout: bool = True) -> _FileInfo:
     """Check the file's headers and (``layout``) its geometry; what :class:`MEDSFile`
     keeps."""
     if not os.path.exists(path):
-        raise FileNotFoundError(f"MEDS file not found: {path}")
+        raise InputNotFoundError(f"MEDS file not found: {path}")
     if os.path.isdir(path):
         raise MEDSError(f"{path}: is a directory, not a MEDS FITS file")
     with open(path, "rb") as fh:

@@ -22,8 +22,8 @@ from types import TracebackType
 import fitsio
 import numpy as np
 
+from mcalflow.errors import MEDSError
 from mcalflow.io import meds_layout as L
-from mcalflow.io.errors import MEDSError
 from mcalflow.stamps import StampBatch
 
 _INIT_BLOCK = 100_000  # object_data rows pre-filled per fitsio call (bounds memory)

@@ -39,6 +39,12 @@ class StampSource(Protocol):
         ...
 
 
+def has_rows(source) -> bool:
+    """Whether ``source`` gives catalog rows itself (``read_table(start, stop)``, e.g. the
+    analytic toy model) instead of stamps to measure."""
+    return callable(getattr(source, "read_table", None))
+
+
 def check_range(start: int, stop: int, n: int, name: str) -> tuple[int, int]:
     """Validate a half-open object range against ``n`` objects.
 

@@ -17,8 +17,8 @@ import os
 import numpy as np
 import xarray as xr
 
+from mcalflow.errors import InputNotFoundError, ZarrStoreError
 from mcalflow.io.assemble import batch_from_stored
-from mcalflow.io.errors import ZarrStoreError
 from mcalflow.io.protocol import check_range, input_stem
 from mcalflow.stamps import StampBatch
 
@@ -78,7 +78,7 @@ def write_zarr(
     ds = batch_to_dataset(batch)
     if append:
         if not os.path.exists(path):
-            raise FileNotFoundError(f"cannot append: Zarr store not found: {path}")
+            raise InputNotFoundError(f"cannot append: Zarr store not found: {path}")
         ds.to_zarr(path, mode="a", append_dim="obj", consolidated=False)
         return
     if os.path.exists(path) and not overwrite:
@@ -109,7 +109,7 @@ class ZarrStamps:
     def __init__(self, path: str | os.PathLike):
         self.path = os.fspath(path)
         if not os.path.exists(self.path):
-            raise FileNotFoundError(f"Zarr stamp store not found: {self.path}")
+            raise InputNotFoundError(f"Zarr stamp store not found: {self.path}")
         ds = self._open()
         missing = [v for v in REQUIRED_VARIABLES if v not in ds.variables]
         if missing:

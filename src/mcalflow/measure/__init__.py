@@ -3,7 +3,7 @@
 Every estimator takes batched ``image, weight (N, ny, nx)``, ``jacobian (N, 2, 2)``,
 ``row0, col0 (N,)`` and returns a dict of length-N arrays with the keys
 :data:`~mcalflow.measure.result.RESULT_KEYS`; per-object failures are flagged with the
-bits of :mod:`mcalflow.measure.flags`, never raised.
+bits of :mod:`mcalflow.flags`, never raised.
 """
 
 from mcalflow.measure.am import admom

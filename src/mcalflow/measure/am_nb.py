@@ -14,7 +14,7 @@ import math
 import numpy as np
 from numba import njit
 
-from mcalflow.measure import flags as F
+from mcalflow import flags as F
 from mcalflow.measure.model_nb import (
     CHI2_MAX,
     col_range,

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from mcalflow.errors import McalflowValueError
+
 
 def run_estimator(
     name: str,
@@ -43,4 +45,4 @@ def run_estimator(
         return wmom(image, weight, jacobian, row0, col0, fwhm=wmom_fwhm)
     if name == "gauss":
         return fit_gauss(image, weight, jacobian, row0, col0, *kernel_moments)
-    raise ValueError(f"unknown estimator {name!r}; allowed ['am', 'wmom', 'gauss']")
+    raise McalflowValueError("unknown estimator", name, ["am", "wmom", "gauss"])

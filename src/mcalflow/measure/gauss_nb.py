@@ -21,7 +21,7 @@ import math
 import numpy as np
 from numba import njit
 
-from mcalflow.measure import flags as F
+from mcalflow import flags as F
 from mcalflow.measure.am_nb import admom_one
 from mcalflow.measure.model_nb import (
     any_good,

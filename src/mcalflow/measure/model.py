@@ -2,25 +2,10 @@
 
 from __future__ import annotations
 
-import numba
 import numpy as np
 
-from mcalflow.measure.model_nb import flux_s2n_one, render_one
+from mcalflow.measure.model_nb import flux_s2n_batch, render_batch
 from mcalflow.measure.result import as_inputs, per_object
-
-
-@numba.njit(cache=True, nogil=True)
-def _render_batch(out, jac, row, col, Irr, Irc, Icc, flux):
-    for i in range(out.shape[0]):
-        render_one(out[i], jac[i], row[i], col[i], Icc[i], Irc[i], Irr[i], flux[i])
-
-
-@numba.njit(cache=True, nogil=True)
-def _flux_s2n_batch(image, weight, jac, row, col, Irr, Irc, Icc, flux, s2n):
-    for i in range(image.shape[0]):
-        flux[i], s2n[i] = flux_s2n_one(
-            image[i], weight[i], jac[i], row[i], col[i], Icc[i], Irc[i], Irr[i]
-        )
 
 
 def render_gauss(
@@ -67,7 +52,7 @@ def render_gauss(
             ((row, "row"), (col, "col"), (Irr, "Irr"), (Irc, "Irc"), (Icc, "Icc"),
              (flux, "flux"))]
     out = np.zeros((n, ny, nx))
-    _render_batch(out, jac, *args)
+    render_batch(out, jac, *args)
     return out
 
 
@@ -107,5 +92,5 @@ def model_flux_s2n(
     Irr, Irc, Icc = (per_object(a, n, k) for a, k in ((Irr, "Irr"), (Irc, "Irc"), (Icc, "Icc")))
     flux = np.full(n, np.nan)
     s2n = np.full(n, np.nan)
-    _flux_s2n_batch(image, weight, jacobian, row, col, Irr, Irc, Icc, flux, s2n)
+    flux_s2n_batch(image, weight, jacobian, row, col, Irr, Irc, Icc, flux, s2n)
     return flux, s2n

@@ -163,3 +163,20 @@ def finalize(flag, res, fail_bit):
             if i != 5 and i != 6:
                 res[i] = math.nan
     return flag
+
+
+@njit(cache=True, nogil=True)
+def render_batch(out, jac, row, col, Irr, Irc, Icc, flux):
+    """Render Gaussian ``i`` into ``out[i]`` for every object (:func:`render_one`)."""
+    for i in range(out.shape[0]):
+        render_one(out[i], jac[i], row[i], col[i], Icc[i], Irc[i], Irr[i], flux[i])
+
+
+@njit(cache=True, nogil=True)
+def flux_s2n_batch(image, weight, jac, row, col, Irr, Irc, Icc, flux, s2n):
+    """Flux and S/N of every object's Gaussian model (:func:`flux_s2n_one`) into
+    ``flux`` and ``s2n``."""
+    for i in range(image.shape[0]):
+        flux[i], s2n[i] = flux_s2n_one(
+            image[i], weight[i], jac[i], row[i], col[i], Icc[i], Irc[i], Irr[i]
+        )

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from numba import njit
 
-from mcalflow.measure import flags as F
+from mcalflow import flags as F
 from mcalflow.measure.am_nb import _weighted_sums
 from mcalflow.measure.model_nb import any_good, finalize, flux_s2n_one
 from mcalflow.measure.result import (

@@ -28,8 +28,9 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from mcalflow import flags as F
+from mcalflow.errors import McalflowValueError
 from mcalflow.measure import admom
-from mcalflow.measure import flags as F
 from mcalflow.metacal.wcs import center_offset, galsim_wcs
 
 if TYPE_CHECKING:
@@ -141,7 +142,7 @@ def make_kernels(
                 image[i] = _draw_symmetrized(psf[i], jacobian[i], psf_row0[i], psf_col0[i],
                                              dilation[i] * grow, size)
     else:
-        raise ValueError(f"unknown kernel {kind!r}; allowed fitgauss, symmetrize, gauss")
+        raise McalflowValueError("unknown kernel", kind, ["fitgauss", "symmetrize", "gauss"])
 
     if image is None:
         bad = ~np.isfinite(sigma) | (sigma <= 0)

@@ -10,8 +10,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from mcalflow import flags as F
 from mcalflow.measure import fit_gauss, render_gauss
-from mcalflow.measure import flags as F
 
 
 def replace_masked(

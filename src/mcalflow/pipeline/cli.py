@@ -6,13 +6,14 @@ import argparse
 import sys
 import time
 
-import yaml
-
+from mcalflow.errors import McalflowError, McalflowValueError
 from mcalflow.pipeline.cluster import add_cluster_arguments
 
-#: what a user can cause (bad inputs, options, cuts, run directories): one error line,
-#: exit code 2, no traceback. RuntimeError covers a locked or unfinished run directory.
-USER_ERRORS = (ValueError, OSError, RuntimeError, yaml.YAMLError)
+#: one error line, exit code 2, no traceback: what a user can cause (bad inputs, options,
+#: cuts, run directories: :class:`~mcalflow.errors.McalflowError`) and what the system
+#: refuses (OSError: permissions, a full disk). Anything else is a bug and shows its
+#: traceback.
+USER_ERRORS = (McalflowError, OSError)
 
 
 def register(sub) -> None:
@@ -50,45 +51,57 @@ def register(sub) -> None:
     s.set_defaults(func=_summarize)
 
 
+def _spec(args: argparse.Namespace):
+    """The RunSpec of ``mcalflow run``'s arguments (and ``--config``)."""
+    from mcalflow.pipeline.spec import RunSpec, load_config
+
+    config, run = load_config(args.config, {
+        "cuts": args.cuts, "batch_size": args.batch_size, "npatch": args.npatch,
+        "engine": args.engine, "seed": args.seed,
+    })
+    return RunSpec(inputs=args.inputs, out=args.out, config=config, cuts=tuple(run["cuts"]),
+                   npatch=run["npatch"], batch_size=run["batch_size"], paired=args.paired,
+                   shear=tuple(args.shear) if args.shear else None, overwrite=args.overwrite)
+
+
 def _run(args: argparse.Namespace) -> int:
     import contextlib
 
-    from mcalflow.pipeline.cluster import ClusterError, StartingClient, cluster_options
+    from mcalflow.pipeline.cluster import StartingClient, cluster_options
     from mcalflow.pipeline.lock import run_lock
-    from mcalflow.pipeline.spec import RunSpec, load_config
 
     hold = contextlib.ExitStack()
     try:
-        config, run = load_config(args.config, {
-            "cuts": args.cuts, "batch_size": args.batch_size, "npatch": args.npatch,
-            "engine": args.engine, "seed": args.seed,
-        })
-        spec = RunSpec(inputs=args.inputs, out=args.out, config=config, cuts=tuple(run["cuts"]),
-                       npatch=run["npatch"], batch_size=run["batch_size"], paired=args.paired,
-                       shear=tuple(args.shear) if args.shear else None,
-                       overwrite=args.overwrite)
         if args.dry_run:
-            return _dry_run(spec, args)
+            return _dry_run(_spec(args), args)
+        options = cluster_options(args)
         if args.dashboard:  # Panel is there, or one error line before any work
             from mcalflow.dashboard.server import require_panel
 
             require_panel(preload=True)
-        hold.enter_context(run_lock(spec.out))
-        # the workers spawn and import while this process imports the pipeline, reads the
-        # inputs' headers and loads its kernels (a refused run prints only its error)
-        starting = hold.enter_context(StartingClient(**cluster_options(args)))
+        # imported before the cluster thread starts: two threads importing dask's modules
+        # at once can meet one half-initialised (an ImportError, seen in fresh processes)
         from mcalflow.pipeline.plan import open_inputs, plan_run
         from mcalflow.pipeline.report import format_summary
         from mcalflow.pipeline.run import run_survey
         from mcalflow.pipeline.warmup import warm_kernels
 
+        # the workers spawn and import while this process checks the options, reads the
+        # inputs' headers and loads its kernels; a run refused meanwhile prints only its
+        # error (the cluster is closed unannounced)
+        starting = hold.enter_context(StartingClient(**options))
+        spec = _spec(args)
+        hold.enter_context(run_lock(spec.out))
         opened = open_inputs(spec)  # missing, unreadable inputs; a run directory in use
         path, source = next(iter(opened.sources.items()))
         warm_kernels(path, spec.config, source=source, quiet=args.no_progress)
-    except (ClusterError, *USER_ERRORS) as err:
+    except USER_ERRORS as err:
         hold.close()
         print(f"mcalflow run: error: {err}", file=sys.stderr)
         return 2
+    except BaseException:  # e.g. Ctrl-C while starting: close the cluster too
+        hold.close()
+        raise
     with hold:
         try:  # TLS settings and the scheduler checked before anything runs
             client = starting.result()
@@ -98,7 +111,7 @@ def _run(args: argparse.Namespace) -> int:
                 from mcalflow.dashboard.cli import serve_run
 
                 hold.callback(serve_run(spec.out, client, args.dashboard_port).stop)
-        except (ClusterError, *USER_ERRORS) as err:
+        except USER_ERRORS as err:
             print(f"mcalflow run: error: {err}", file=sys.stderr)
             return 2
         result = run_survey(spec, client=client, progress=not args.no_progress, plan=plan)
@@ -146,7 +159,7 @@ def _duration(seconds: float) -> str:
 
 
 def _summarize(args: argparse.Namespace) -> int:
-    from mcalflow.pipeline.cluster import ClusterError, cluster_options, dask_client
+    from mcalflow.pipeline.cluster import cluster_options, dask_client
     from mcalflow.pipeline.report import format_summary
     from mcalflow.pipeline.run import summarize_catalog
     from mcalflow.pipeline.saved_cuts import CUTS_JSON, load_saved_cuts
@@ -157,7 +170,8 @@ def _summarize(args: argparse.Namespace) -> int:
         saved = load_saved_cuts(args.out)  # cuts saved from the dashboard
         args.cuts = list(dict.fromkeys(c.strip() for c in [*(args.cuts or []), *saved]))
         if not args.cuts:
-            raise ValueError(f"no cuts: give --cut EXPR (none saved in {args.out}/{CUTS_JSON})")
+            raise McalflowValueError(f"no cuts: give --cut EXPR (none saved in "
+                                     f"{args.out}/{CUTS_JSON})")
         check_cuts(args.cuts)
         n_rows = sum(load_run(args.out)["sizes"].values())
         options = cluster_options(args)
@@ -170,7 +184,7 @@ def _summarize(args: argparse.Namespace) -> int:
             sums, shear = summarize_catalog(args.out, args.cuts, npatch=args.npatch,
                                             client=client)
             seconds = time.perf_counter() - t0
-    except (ClusterError, *USER_ERRORS) as err:
+    except USER_ERRORS as err:
         print(f"mcalflow summarize: error: {err}", file=sys.stderr)
         return 2
     if saved:

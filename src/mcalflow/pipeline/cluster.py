@@ -24,6 +24,8 @@ import threading
 from collections.abc import Iterator
 from typing import TYPE_CHECKING, Any
 
+from mcalflow.errors import ClusterConfigError, SchedulerUnreachableError
+
 if TYPE_CHECKING:
     from distributed import Client, Security
 
@@ -54,31 +56,6 @@ DEFAULT_DASHBOARD = f"{LOOPBACK_HOST}:0"
 #: this first check uses it: the Client keeps Dask's timeouts, which also bound how long
 #: it tries to reconnect after a network hiccup during a long run.
 CONNECT_TIMEOUT = 5.0
-
-
-class ClusterError(Exception):
-    """A cluster setting that cannot work; its message is one line, for the CLI."""
-
-
-class ClusterConfigError(ClusterError, ValueError):
-    """Inconsistent or incomplete cluster options (workers, TLS files, addresses)."""
-
-
-class SchedulerUnreachableError(ClusterError, ConnectionError):
-    """No Dask scheduler answered at an address within the connect timeout.
-
-    Parameters
-    ----------
-    address : str
-        The scheduler address tried.
-    reason : str
-        What the connection attempt reported.
-    """
-
-    def __init__(self, address: str, reason: str):
-        super().__init__(f"cannot reach the Dask scheduler at {address} ({reason})")
-        self.address = address
-        self.reason = reason
 
 
 def positive_int(text: str) -> int:
@@ -433,6 +410,10 @@ class StartingClient:
     """
 
     def __init__(self, quiet: bool = False, **options):
+        # Dask's modules are imported here, in the caller's thread, before the start
+        # thread: two threads importing them at once can meet one half-initialised
+        import distributed  # noqa: F401
+
         self._quiet = quiet
         self._manager = dask_client(**options, quiet=True)
         self._client: Client | None = None

@@ -32,10 +32,11 @@ import pyarrow as pa
 
 from mcalflow.batch import measure_batch
 from mcalflow.config import MetacalConfig
+from mcalflow.errors import McalflowValueError
 from mcalflow.io.catalog import conform, part_info, part_name, read_catalog, write_part
 from mcalflow.io.fingerprint import fingerprint, token
 from mcalflow.io.inputs import open_input
-from mcalflow.io.protocol import StampSource
+from mcalflow.io.protocol import StampSource, has_rows
 from mcalflow.stats.patches import assign_patches, patches_from_groups
 from mcalflow.stats.report import REPORT_COLUMNS, RunReport
 from mcalflow.stats.sums import ShearSums, required_columns
@@ -185,7 +186,7 @@ def plan_tasks(inputs: list[InputPlan], batch_size: int,
     the batch size and ``max_tasks``.
     """
     if batch_size < 1:
-        raise ValueError(f"batch size must be >= 1 (got {batch_size})")
+        raise McalflowValueError("batch size must be >= 1", batch_size)
     counts = [-(-inp.n // batch_size) for inp in inputs]
     per_task = partition_size(sum(counts), max_tasks)
     tasks, current, room = [], [], per_task
@@ -238,7 +239,7 @@ def plan_parts(
         ``MetacalConfig()``).
     """
     if batch_size < 1:
-        raise ValueError(f"batch size must be >= 1 (got {batch_size})")
+        raise McalflowValueError("batch size must be >= 1", batch_size)
     layout = Layout(catalog_dir, batch_size, config_key(config or MetacalConfig()))
     parts = []
     for path in inputs:
@@ -329,8 +330,11 @@ def run_part(part: Part, config: MetacalConfig, spec: SumsSpec) -> Totals:
     if part.is_complete():
         return sum_part(part, spec, resumed=True)
     source = part.source if part.source is not None else open_input(part.input)
-    batch = source.read_batch(part.start, part.stop)
-    table = conform(spec.fill_patches(measure_batch(batch, config)))
+    if has_rows(source):  # a source of measured rows (the toy model): nothing to measure
+        table = source.read_table(part.start, part.stop)
+    else:
+        table = measure_batch(source.read_batch(part.start, part.stop), config)
+    table = conform(spec.fill_patches(table))
     write_part(table, part.path, provenance=part.provenance())
     return spec.totals(table, part.half)
 

@@ -38,6 +38,7 @@ from functools import reduce
 import numpy as np
 import xarray as xr
 
+from mcalflow.errors import InputError
 from mcalflow.io.catalog import write_bytes_atomic
 from mcalflow.pipeline.graph import SumsSpec, Totals, run_task
 from mcalflow.stats.report import RunReport
@@ -202,7 +203,7 @@ def read_progress(path: str) -> Progress:
             report = _unpack(header["report"], "report", arrays)
             centers = arrays["centers"] if "centers" in arrays.files else None
     except (KeyError, TypeError, ValueError, zipfile.BadZipFile) as err:  # also JSON errors
-        raise ValueError(f"{path} is not an mcalflow progress file ({err})") from None
+        raise InputError(f"{path} is not an mcalflow progress file ({err})") from None
     return Progress(ShearSums(sums), RunReport(report), ProgressRecord(**header["record"]),
                     centers)
 

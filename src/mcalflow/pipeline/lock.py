@@ -16,17 +16,11 @@ import socket
 import time
 from collections.abc import Iterator
 
+from mcalflow.errors import OutputDirError, RunLockedError
+
 LOCK_NAME = ".mcalflow.lock"
 
 _held: dict[str, int] = {}  # realpath of the run directory -> open lock file descriptor
-
-
-class RunLockedError(RuntimeError):
-    """Another process holds the run directory; the message names it."""
-
-
-class OutputDirError(OSError):
-    """The output directory cannot be created or written."""
 
 
 def prepare_out_dir(out: str) -> str:

@@ -17,6 +17,7 @@ from dataclasses import dataclass
 import dask.bag as db
 import numpy as np
 
+from mcalflow.errors import InputNotFoundError, RunError
 from mcalflow.io.catalog import part_name
 from mcalflow.io.fingerprint import fingerprint
 from mcalflow.io.inputs import expand_inputs, open_input
@@ -127,15 +128,15 @@ def open_inputs(spec: RunSpec) -> OpenedInputs:
         sources[item if isinstance(item, str) else src.name] = src
     paths = list(sources)
     if len(paths) != len(items):
-        raise ValueError(f"two opened inputs have the same name: {sorted(paths)}")
+        raise RunError(f"two opened inputs have the same name: {sorted(paths)}")
     stems: dict[str, str] = {}
     for path in paths:  # parts are named by input stem: two inputs must not share one
         other = stems.setdefault(part_name(path, 0), path)
         if other != path:
-            raise ValueError(f"inputs {other} and {path} have the same file name; their "
+            raise RunError(f"inputs {other} and {path} have the same file name; their "
                              "catalog parts would overwrite each other (rename one)")
     if sum(len(src) for src in sources.values()) == 0:
-        raise ValueError(f"no objects in the inputs {paths}")
+        raise RunError(f"no objects in the inputs {paths}")
     fingerprints = {path: _fingerprint(path, src) for path, src in sources.items()}
     if not spec.overwrite:
         check_same_run(spec, paths, fingerprints)
@@ -202,21 +203,20 @@ def resolve_inputs(spec: RunSpec) -> tuple[list[str], dict[str, str] | None, tup
 
 def _expand(spec: RunSpec) -> tuple[list, dict[str, str] | None, tuple | None]:
     opened = [x for x in spec.inputs if not isinstance(x, str | os.PathLike)]
-    if opened:  # readers built in Python (in-memory batches, synthetic sources)
-        if len(opened) != len(spec.inputs) or spec.paired:
-            raise ValueError("opened inputs (StampSource objects) cannot be mixed with paths "
-                             "or --paired")
-        return list(opened), None, None
+    if opened:  # readers built in Python (in-memory batches, streamed simulations)
+        if len(opened) != len(spec.inputs):
+            raise RunError("opened inputs (StampSource objects) cannot be mixed with paths")
+        return _expand_opened(opened, spec)
     sim_dirs = [p for p in spec.inputs if os.path.isfile(os.path.join(p, "sim.json"))]
     if spec.paired and (len(spec.inputs) != 1 or not os.path.isdir(spec.inputs[0])):
-        raise ValueError("--paired takes one simulation directory (with sim.json)")
+        raise RunError("--paired takes one simulation directory (with sim.json)")
     if spec.paired and not sim_dirs:
-        raise FileNotFoundError(f"paired run: {os.path.join(spec.inputs[0], 'sim.json')} "
+        raise InputNotFoundError(f"paired run: {os.path.join(spec.inputs[0], 'sim.json')} "
                                 "not found")
     if not sim_dirs:
         return expand_inputs(spec.inputs), None, None
     if len(spec.inputs) != 1:
-        raise ValueError(f"a simulation directory ({sim_dirs[0]}) is measured on its own; "
+        raise RunError(f"a simulation directory ({sim_dirs[0]}) is measured on its own; "
                          "pass it alone, or name its member files instead")
     from mcalflow.sims.design import SimDescription
 
@@ -228,15 +228,36 @@ def _expand(spec: RunSpec) -> tuple[list, dict[str, str] | None, tuple | None]:
     signs = {m.sign for m in desc.members}
     if len(desc.members) == 1 or signs != {1, -1}:
         if spec.paired:
-            raise ValueError(f"{sim_json}: a paired run needs plus and minus members "
+            raise RunError(f"{sim_json}: a paired run needs plus and minus members "
                              f"(this simulation has {[m.name for m in desc.members]})")
         return inputs, None, None
     halves = {path: ("plus" if m.sign > 0 else "minus")
               for path, m in zip(inputs, desc.members, strict=True)}
     shear = tuple(spec.shear) if spec.shear is not None else tuple(desc.shear or (0.0, 0.0))
     if not any(shear):
-        raise ValueError("paired run needs a nonzero true shear (--shear g1 g2)")
+        raise RunError("paired run needs a nonzero true shear (--shear g1 g2)")
     return inputs, halves, shear
+
+
+def _expand_opened(opened: list, spec: RunSpec) -> tuple[list, dict | None, tuple | None]:
+    """Halves and shear of opened sources: each source of a paired design carries its
+    ``half`` (``"plus"`` / ``"minus"``) and ``shear`` (of the plus half), as the streamed
+    simulations of :mod:`mcalflow.sims.stream` do; ``spec.shear`` overrides the shear."""
+    halves = {src.name: getattr(src, "half", None) for src in opened}
+    if all(h is None for h in halves.values()):
+        if spec.paired:
+            raise RunError("a paired run of opened inputs needs sources that carry their "
+                           "half ('plus' / 'minus')")
+        return list(opened), None, None
+    if set(halves.values()) != {"plus", "minus"}:
+        raise RunError(f"a paired run needs plus and minus sources (got {halves})")
+    shears = {tuple(getattr(src, "shear", None) or (0.0, 0.0)) for src in opened}
+    if spec.shear is None and len(shears) != 1:
+        raise RunError(f"the sources of a paired run disagree on the true shear: {shears}")
+    shear = tuple(spec.shear) if spec.shear is not None else shears.pop()
+    if not any(shear):
+        raise RunError("paired run needs a nonzero true shear (--shear g1 g2)")
+    return list(opened), halves, shear
 
 
 def sky_patch_centers(sources: dict, npatch: int) -> np.ndarray | None:

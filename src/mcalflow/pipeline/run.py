@@ -11,6 +11,7 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass
 
+from mcalflow.errors import RunIncompleteError
 from mcalflow.pipeline.graph import SumsSpec, build_graph, compute, plan_tasks
 from mcalflow.pipeline.live import compute_live
 from mcalflow.pipeline.lock import run_lock
@@ -122,7 +123,7 @@ def summarize_catalog(out: str, cuts, npatch: int | None = None, client=None,
     counts = totals.report.count_parts()
     if counts["missing_parts"]:
         total = counts["parts"] + counts["missing_parts"]
-        raise RuntimeError(f"{out}: only {counts['parts']} of {total} parts are complete; "
+        raise RunIncompleteError(f"{out}: only {counts['parts']} of {total} parts are complete; "
                            "re-run `mcalflow run` to finish before summarising")
     shear = tuple(run["shear"]) if run.get("shear") else None
     return totals.sums, shear

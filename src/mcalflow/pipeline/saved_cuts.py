@@ -11,6 +11,7 @@ from __future__ import annotations
 import json
 import os
 
+from mcalflow.errors import InputError
 from mcalflow.io.catalog import write_bytes_atomic
 from mcalflow.stats.cuts import check_cuts
 
@@ -38,10 +39,10 @@ def load_saved_cuts(out: str) -> list[str]:
         with open(path) as fh:
             data = json.load(fh)
     except ValueError as err:
-        raise ValueError(f"{path} is not valid JSON ({err})") from None
+        raise InputError(f"{path} is not valid JSON ({err})") from None
     cuts = data.get("cuts") if isinstance(data, dict) else None
     if not isinstance(cuts, list) or not all(isinstance(c, str) for c in cuts):
-        raise ValueError(f"{path}: expected {{\"cuts\": [\"expression\", ...]}}")
+        raise InputError(f"{path}: expected {{\"cuts\": [\"expression\", ...]}}")
     if cuts:
         check_cuts(cuts)
     return cuts

@@ -15,6 +15,7 @@ from dataclasses import dataclass, field
 import yaml
 
 from mcalflow.config import MetacalConfig
+from mcalflow.errors import InputError, InputNotFoundError, RunError
 from mcalflow.io.catalog import write_bytes_atomic
 from mcalflow.io.fingerprint import describe_change
 from mcalflow.pipeline.graph import InputPlan, Layout, config_key
@@ -66,9 +67,9 @@ class RunSpec:
     def __post_init__(self):
         check_cuts(list(self.cuts))  # a bad cut fails here, before any work
         if self.npatch < 2:
-            raise ValueError(f"npatch must be >= 2 for jackknife errors (got {self.npatch})")
+            raise RunError(f"npatch must be >= 2 for jackknife errors (got {self.npatch})")
         if self.batch_size < 1:
-            raise ValueError(f"batch_size must be >= 1 (got {self.batch_size})")
+            raise RunError(f"batch_size must be >= 1 (got {self.batch_size})")
 
 
 def load_config(path: str | None, overrides: dict) -> tuple[MetacalConfig, dict]:
@@ -88,10 +89,16 @@ def load_config(path: str | None, overrides: dict) -> tuple[MetacalConfig, dict]
     """
     data = {}
     if path:
+        if not os.path.isfile(path):
+            raise InputNotFoundError(f"run configuration not found: {path}")
         with open(path) as fh:
-            data = yaml.safe_load(fh) or {}
+            try:
+                data = yaml.safe_load(fh) or {}
+            except yaml.YAMLError as err:
+                text = " ".join(str(err).split())
+                raise InputError(f"{path} is not valid YAML: {text}") from None
         if not isinstance(data, dict):
-            raise ValueError(f"{path}: expected a mapping of options")
+            raise RunError(f"{path}: expected a mapping of options")
     data.update({k: v for k, v in overrides.items() if v is not None})
     run = {"cuts": list(DEFAULT_CUTS), "npatch": 100, "batch_size": 100}
     for key in RUN_KEYS:
@@ -106,7 +113,7 @@ def load_run(out: str) -> dict:
     """The ``run.json`` of a finished or interrupted run."""
     path = os.path.join(out, RUN_JSON)
     if not os.path.exists(path):
-        raise FileNotFoundError(f"{path} not found: is {out} an mcalflow run directory?")
+        raise InputNotFoundError(f"{path} not found: is {out} an mcalflow run directory?")
     with open(path) as fh:
         return json.load(fh)
 
@@ -149,12 +156,12 @@ def check_same_run(spec: RunSpec, inputs, fingerprints: dict[str, dict]) -> None
     try:
         old = load_run(spec.out)
     except ValueError as err:
-        raise ValueError(f"{path} is not readable ({err}); {AFRESH}") from None
+        raise RunError(f"{path} is not readable ({err}); {AFRESH}") from None
     new = {"inputs": inputs, "config": spec.config.to_dict(), "batch_size": spec.batch_size,
            "cuts": list(spec.cuts), "npatch": spec.npatch}
     for key, value in new.items():
         if old.get(key) != value:
-            raise ValueError(f"{spec.out} holds a run with a different {key} "
+            raise RunError(f"{spec.out} holds a run with a different {key} "
                              f"({old.get(key)!r} != {value!r}); {AFRESH}")
     old_fps = old.get("fingerprints") or {}
     for path_in in inputs:
@@ -162,6 +169,6 @@ def check_same_run(spec: RunSpec, inputs, fingerprints: dict[str, dict]) -> None
         if before != fingerprints[path_in]:
             what = ("no fingerprint was recorded" if before is None
                     else describe_change(before, fingerprints[path_in]))
-            raise ValueError(f"input {path_in} changed since the run in {spec.out} began "
+            raise RunError(f"input {path_in} changed since the run in {spec.out} began "
                              f"({what}); its finished parts would mix two versions of the "
                              f"input: {AFRESH}")

@@ -17,6 +17,7 @@ import time
 from mcalflow.batch import measure_batch
 from mcalflow.config import MetacalConfig
 from mcalflow.io.inputs import open_input
+from mcalflow.io.protocol import has_rows
 from mcalflow.metacal.engine_fourier import load_tables
 
 #: seconds before the warm-up says what it is doing: a warm cache loads in well under
@@ -46,6 +47,8 @@ def warm_kernels(path: str, config: MetacalConfig, start: int = 0, quiet: bool =
     float
         Seconds spent.
     """
+    if source is not None and has_rows(source):  # rows, not stamps: nothing to compile
+        return 0.0
     load_tables()  # imports GalSim: not compiling, so not inside the timed notice
     t0 = time.perf_counter()
     done = threading.Event()

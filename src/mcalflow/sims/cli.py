@@ -13,16 +13,13 @@ def register(sub) -> None:
     kinds = sim.add_subparsers(dest="sim_kind", required=True)
 
     bdk = kinds.add_parser("bdk", help="bulge + disk + knots galaxies (paper section 5.1)")
-    _image_args(bdk, shear_default=(0.02, 0.0))
-    bdk.add_argument("--stars", type=float, default=0.0, help="fraction of stars (e.g. 0.1)")
-    bdk.add_argument("--no-knots", action="store_true", help="smooth disks without knots")
+    design_arguments(bdk, "bdk", shear_default=(0.02, 0.0))
+    _image_args(bdk)
     bdk.set_defaults(func=_run_image, kind="bdk")
 
     rg = kinds.add_parser("rg", help="real COSMOS galaxies, aberrated PSFs (section 5.2)")
-    _image_args(rg, shear_default=None)
-    rg.add_argument("--catalog", action="append", default=None, metavar="FILE",
-                    help="RealGalaxyCatalog file (repeatable; default the shared ones)")
-    rg.add_argument("--catalog-dir", default=None, help="directory of the catalog files")
+    design_arguments(rg, "rg", shear_default=None)
+    _image_args(rg)
     rg.add_argument("--field-size", type=int, default=1000,
                     help="objects per random constant-shear field (when --shear is not given)")
     rg.set_defaults(func=_run_image, kind="rg")
@@ -43,24 +40,71 @@ def register(sub) -> None:
     fig.set_defaults(func=_run_figures)
 
 
-def _image_args(p: argparse.ArgumentParser, shear_default) -> None:
+def design_arguments(p: argparse.ArgumentParser, kind: str,
+                     shear_default: tuple[float, float] | None) -> None:
+    """The options that decide what is simulated, shared by ``mcalflow sim bdk|rg`` and
+    ``mcalflow validate bdk|rg`` (:func:`sim_config` reads them back)."""
     from mcalflow.sims.config import DEFAULT_FLUX_SCALE, DEFAULT_NOISE_SIGMA
 
     p.add_argument("--n", type=int, required=True, help="number of galaxies")
     p.add_argument("--shear", type=float, nargs=2, default=shear_default, metavar=("G1", "G2"))
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--out", required=True, help="output directory")
-    p.add_argument("--paired", action="store_true", help="+g and -g members")
     p.add_argument("--negate-noise", action="store_true", help="also the negated-noise pair")
     p.add_argument("--rotate", action="store_true", help="also the 90-degree rotated pairs")
-    p.add_argument("--preselect", type=float, default=None, metavar="S2N",
-                   help="keep objects with admom S/N above this (decided on 'plus')")
     p.add_argument("--bad-pixels", type=float, default=0.0, metavar="FRAC")
     p.add_argument("--mask-rotate", action="store_true",
                    help="complete each mask with its 90-degree rotation")
     p.add_argument("--noise", type=float, default=DEFAULT_NOISE_SIGMA, help="pixel noise sigma")
     p.add_argument("--flux-scale", type=float, default=DEFAULT_FLUX_SCALE)
     p.add_argument("--patch-size", type=int, default=1, help="galaxies per jackknife patch")
+    if kind == "bdk":
+        p.add_argument("--stars", type=float, default=0.0, help="fraction of stars (e.g. 0.1)")
+        p.add_argument("--no-knots", action="store_true", help="smooth disks without knots")
+    else:
+        p.add_argument("--catalog", action="append", default=None, metavar="FILE",
+                       help="RealGalaxyCatalog file (repeatable; default the shared ones)")
+        p.add_argument("--catalog-dir", default=None, help="directory of the catalog files")
+
+
+def sim_config(args: argparse.Namespace, *, paired: bool, preselect: float | None = None,
+               field_size: int | None = None):
+    """The :class:`~mcalflow.sims.config.SimConfig` of :func:`design_arguments` values.
+
+    Parameters
+    ----------
+    args : argparse.Namespace
+        With ``kind`` (``"bdk"`` or ``"rg"``) and the :func:`design_arguments` values.
+    paired : bool
+    preselect : float, optional
+    field_size : int, optional
+        Objects per random-shear field (RG without ``--shear``).
+    """
+    from mcalflow.sims.config import SimConfig
+
+    kw = {}
+    if args.kind == "bdk":
+        kw.update(stars=args.stars, knots=not args.no_knots)
+    else:
+        if args.catalog:
+            cdir = args.catalog_dir or str(Path(args.catalog[0]).parent)
+            kw["catalogs"] = tuple((Path(c).name, cdir) for c in args.catalog)
+        if field_size is not None:
+            kw["field_size"] = field_size
+    return SimConfig(
+        kind=args.kind, n=args.n, seed=args.seed,
+        shear=None if args.shear is None else tuple(args.shear),
+        noise_sigma=args.noise, flux_scale=args.flux_scale, bad_pixels=args.bad_pixels,
+        mask_rotate=args.mask_rotate, preselect=preselect, paired=paired,
+        negate_noise=args.negate_noise, rotate=args.rotate, patch_size=args.patch_size, **kw,
+    )
+
+
+def _image_args(p: argparse.ArgumentParser) -> None:
+    """The options of ``mcalflow sim bdk|rg`` that decide how (and where) it is written."""
+    p.add_argument("--out", required=True, help="output directory")
+    p.add_argument("--paired", action="store_true", help="+g and -g members")
+    p.add_argument("--preselect", type=float, default=None, metavar="S2N",
+                   help="keep objects with admom S/N above this (decided on 'plus')")
     p.add_argument("--workers", type=int, default=1, help="processes (1: synchronous)")
     p.add_argument("--chunk-size", type=int, default=None,
                    help="objects per task (default: ~8 tasks per worker, 10..500)")
@@ -71,25 +115,11 @@ def _image_args(p: argparse.ArgumentParser, shear_default) -> None:
 
 
 def _run_image(args) -> int:
-    from mcalflow.sims.config import SimConfig
-    from mcalflow.sims.paths import SharedDataMissing
+    from mcalflow.errors import SharedDataMissing
     from mcalflow.sims.runner import run_sim
 
-    kw = {}
-    if args.kind == "bdk":
-        kw.update(stars=args.stars, knots=not args.no_knots)
-    else:
-        if args.catalog:
-            cdir = args.catalog_dir or str(Path(args.catalog[0]).parent)
-            kw["catalogs"] = tuple((Path(c).name, cdir) for c in args.catalog)
-        kw["field_size"] = args.field_size
-    cfg = SimConfig(
-        kind=args.kind, n=args.n, seed=args.seed,
-        shear=None if args.shear is None else tuple(args.shear),
-        noise_sigma=args.noise, flux_scale=args.flux_scale, bad_pixels=args.bad_pixels,
-        mask_rotate=args.mask_rotate, preselect=args.preselect, paired=args.paired,
-        negate_noise=args.negate_noise, rotate=args.rotate, patch_size=args.patch_size, **kw,
-    )
+    cfg = sim_config(args, paired=args.paired, preselect=args.preselect,
+                     field_size=args.field_size if args.kind == "rg" else None)
     try:  # inputs from ../shared/data: one clear error before any worker starts
         from mcalflow.sims.cosmos import SizeFluxKDE
 

@@ -9,11 +9,9 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
+from mcalflow.errors import SharedDataMissing
+
 ENV_VAR = "MCALFLOW_SHARED_DATA"
-
-
-class SharedDataMissing(FileNotFoundError):
-    """A shared data file is absent; the message says where it was looked for."""
 
 
 def shared_data_dir() -> Path:

@@ -167,6 +167,95 @@ def truth_row(obj: ObjectDraw) -> dict:
     return row
 
 
+#: noiseless images of a range, keyed by ``(sign, rotate)``: members that differ only in
+#: the sign of the noise (``plus`` / ``plus_neg``) share one rendering
+ModelCache = dict[tuple[int, bool], np.ndarray]
+
+
+def model_key(member: Member) -> tuple[int, bool]:
+    """What a member's noiseless image depends on besides the object: shear sign, rotation."""
+    return (member.sign, member.rotate)
+
+
+@dataclass(frozen=True)
+class MemberStamp:
+    """One member of one object, as written to its MEDS file or streamed.
+
+    Attributes
+    ----------
+    image, noise, weight : ndarray (box, box) float64
+        Noisy (masked) image, fixnoise field and inverse-variance weight.
+    bmask : ndarray (box, box) int32
+    psf : ndarray (psf, psf) float64
+        PSF image, pixel included, unit sum.
+    row0, col0 : float
+        Object centre (zero-based pixels).
+    model_s2n : float
+        ``sqrt(sum m^2) / sigma`` of the noiseless rendering.
+    model : ndarray (box, box) float64
+        The noiseless, unmasked rendering (shared by members of equal :func:`model_key`).
+    """
+
+    image: np.ndarray
+    noise: np.ndarray
+    weight: np.ndarray
+    bmask: np.ndarray
+    psf: np.ndarray
+    row0: float
+    col0: float
+    model_s2n: float
+    model: np.ndarray
+
+
+def render_object(cfg: SimConfig, obj: ObjectDraw, members: list[Member],
+                  models: dict[tuple[int, bool], np.ndarray] | None = None
+                  ) -> dict[str, MemberStamp]:
+    """Every requested member of one object: the one place an object is rendered.
+
+    The MEDS writer (:func:`render_range`, :mod:`mcalflow.sims.runner`) and the streamed
+    source (:class:`mcalflow.sims.stream.SimulatedStamps`) both call this, so object
+    ``k`` is the same stamp either way. The PSF image, the noise field and the fixnoise
+    field are drawn once per object; the noiseless image once per :func:`model_key`
+    (members differing only in the noise sign share it, exactly: it is the same array).
+
+    Parameters
+    ----------
+    cfg : SimConfig
+    obj : ObjectDraw
+        From :func:`draw_object`.
+    members : list of Member
+    models : dict, optional
+        Noiseless images already rendered for this object, keyed by :func:`model_key`;
+        missing ones are rendered and added (the dict is updated in place).
+
+    Returns
+    -------
+    dict
+        ``{member name: MemberStamp}``.
+    """
+    models = {} if models is None else models
+    psf_prof = _psf_profile(obj)
+    psf_img = psf_image(cfg, obj)
+    noise, fix = noise_fields(cfg, obj.index)
+    centre = (cfg.box_size - 1) / 2.0
+    ivar_ok = cfg.noise_sigma > 0
+    ivar = 1.0 / cfg.noise_sigma**2 if ivar_ok else 1.0
+    out = {}
+    for m in members:
+        key = model_key(m)
+        if key not in models:
+            models[key] = render_noiseless(cfg, obj, m, psf_prof)
+        model = models[key]
+        sgn = -1.0 if m.negate_noise else 1.0
+        image, weight, bmask = masks.apply_mask(
+            model + sgn * noise, np.full(model.shape, ivar), obj.mask)
+        dx, dy = member_offset(obj, m)
+        s2n = float(np.sqrt((model**2).sum()) / cfg.noise_sigma) if ivar_ok else np.inf
+        out[m.name] = MemberStamp(image, sgn * fix, weight, bmask, psf_img, centre + dy,
+                                  centre + dx, s2n, model)
+    return out
+
+
 @dataclass
 class MemberArrays:
     """Stacked stamps of one member for a range of objects (before any selection)."""
@@ -190,8 +279,9 @@ def render_range(
     stop: int,
     members: list[Member] | None = None,
     keep: np.ndarray | None = None,
+    models: ModelCache | None = None,
 ) -> tuple[list[dict], dict[str, MemberArrays]]:
-    """Render objects ``start..stop`` for every member.
+    """Render objects ``start..stop`` for every member (:func:`render_object` each).
 
     Parameters
     ----------
@@ -202,6 +292,10 @@ def render_range(
         Members to render (default all of the design).
     keep : ndarray of bool (stop - start,), optional
         Render only these objects (the others still get their truth row).
+    models : dict, optional
+        Noiseless images of the kept objects of this range (``(n_kept, box, box)`` per
+        :func:`model_key`) from an earlier call; used instead of rendering, and the
+        ones rendered here are added when complete (the dict is updated in place).
 
     Returns
     -------
@@ -212,34 +306,31 @@ def render_range(
     """
     members = cfg.members if members is None else members
     keep = np.ones(stop - start, dtype=bool) if keep is None else np.asarray(keep, dtype=bool)
+    models = {} if models is None else models
     n = int(keep.sum())
     shape = (n, cfg.box_size, cfg.box_size)
     out = {m.name: MemberArrays(
         image=np.empty(shape), noise=np.empty(shape), weight=np.empty(shape),
         bmask=np.empty(shape, np.int32), psf=np.empty((n, cfg.psf_size, cfg.psf_size)),
         row0=np.empty(n), col0=np.empty(n), model_s2n=np.empty(n)) for m in members}
+    known = {key: arr for key, arr in dict(models).items() if arr.shape == shape}
+    fresh = {key: np.empty(shape) for key in {model_key(m) for m in members} - set(known)}
     truth = []
-    centre = (cfg.box_size - 1) / 2.0
-    ivar_ok = cfg.noise_sigma > 0
-    ivar = 1.0 / cfg.noise_sigma**2 if ivar_ok else 1.0
     k = 0
     for index, wanted in zip(range(start, stop), keep, strict=True):
         obj = draw_object(cfg, index)
         truth.append({"id": index, "g1": obj.shear[0], "g2": obj.shear[1], **truth_row(obj)})
         if not wanted:
             continue
-        psf_prof = _psf_profile(obj)
-        psf_img = psf_image(cfg, obj)
-        noise, fix = noise_fields(cfg, index)
+        stamps = render_object(cfg, obj, members, {key: arr[k] for key, arr in known.items()})
         for m in members:
-            model = render_noiseless(cfg, obj, m, psf_prof)
-            sgn = -1.0 if m.negate_noise else 1.0
-            image, weight, bmask = masks.apply_mask(
-                model + sgn * noise, np.full(model.shape, ivar), obj.mask)
-            dx, dy = member_offset(obj, m)
-            a = out[m.name]
-            a.image[k], a.noise[k], a.weight[k], a.bmask[k] = image, sgn * fix, weight, bmask
-            a.psf[k], a.row0[k], a.col0[k] = psf_img, centre + dy, centre + dx
-            a.model_s2n[k] = np.sqrt((model**2).sum()) / cfg.noise_sigma if ivar_ok else np.inf
+            st, a = stamps[m.name], out[m.name]
+            a.image[k], a.noise[k], a.weight[k], a.bmask[k] = st.image, st.noise, st.weight, \
+                st.bmask
+            a.psf[k], a.row0[k], a.col0[k], a.model_s2n[k] = st.psf, st.row0, st.col0, \
+                st.model_s2n
+            if model_key(m) in fresh:
+                fresh[model_key(m)][k] = st.model
         k += 1
+    models.update(fresh)  # whole arrays only: another thread never sees a partial one
     return truth, out

@@ -6,7 +6,7 @@
 - :mod:`~mcalflow.stats.bias`: paired m/c, the m/c fit and the nonlinearity fit;
 - :mod:`~mcalflow.stats.response`: <R_a><R_b> and response-weighted means;
 - :mod:`~mcalflow.stats.patches`: deterministic jackknife patches;
-- :mod:`~mcalflow.stats.dask`: Bag.reduction pair and a bounded-memory Parquet reducer.
+- :mod:`~mcalflow.stats.report`: flag counts and histograms as mergeable sums.
 """
 
 from mcalflow.stats.bias import MCFit, NonlinearFit, fit_mc, fit_nonlinear, paired_mc

@@ -28,6 +28,7 @@ from functools import lru_cache, reduce
 import numpy as np
 
 from mcalflow.config import TYPES
+from mcalflow.errors import CutError
 from mcalflow.schema import TYPE_QUANTITIES
 
 #: label of the empty cut
@@ -65,26 +66,6 @@ _DESCRIBE = {
     ast.JoinedStr: "f-string",
     ast.Starred: "starred expression",
 }
-
-
-class CutError(ValueError):
-    """A cut expression that cannot be parsed, is not allowed, or names unknown columns.
-
-    Attributes
-    ----------
-    cut : str
-        The offending cut expression.
-    token : str or None
-        The bad token or sub-expression.
-    allowed : list of str or None
-        The allowed names, for unknown-name errors.
-    """
-
-    def __init__(self, message: str, cut: str, token: str | None = None, allowed=None):
-        super().__init__(message)
-        self.cut = cut
-        self.token = token
-        self.allowed = None if allowed is None else list(allowed)
 
 
 @dataclass(frozen=True)

@@ -27,7 +27,7 @@ import numpy as np
 import xarray as xr
 
 from mcalflow.config import TYPES
-from mcalflow.stats.coords import cached_coords
+from mcalflow.stats.coords import add_aligned, cached_coords
 from mcalflow.stats.table import as_columns
 
 #: flag "types": object flags, the OR over types, then each metacal type
@@ -133,7 +133,9 @@ class RunReport:
             return NotImplemented
         if other._ds.attrs["npatch"] != self._ds.attrs["npatch"]:
             raise ValueError("cannot add reports with different npatch")
-        out = self._ds + other._ds
+        out = add_aligned(self._ds, other._ds)
+        if out is None:
+            out = self._ds + other._ds
         out.attrs = dict(self._ds.attrs)
         return RunReport(out)
 
@@ -142,7 +144,7 @@ class RunReport:
     def flag_counts(self) -> dict:
         """``total``, ``flagged`` (object flags), ``flagged_any_type`` and, for each named bit
         set on some type, the number of objects with it (the run summary's flag counts)."""
-        from mcalflow.measure.flags import FLAG_NAMES
+        from mcalflow.flags import FLAG_NAMES
 
         ds = self._ds
         out = {"total": int(ds["nobj"]), "flagged": int(ds["n_flagged"].sel(ftype="object")),

@@ -33,7 +33,7 @@ import xarray as xr
 
 from mcalflow.config import TYPES
 from mcalflow.stats.accumulate import COMP_VARS, TYPE_VARS, accumulate
-from mcalflow.stats.coords import cached_coords
+from mcalflow.stats.coords import add_aligned, cached_coords
 from mcalflow.stats.cuts import cut_columns, parse_cuts
 from mcalflow.stats.table import as_columns
 
@@ -195,8 +195,12 @@ class ShearSums:
         if not isinstance(other, ShearSums):
             return NotImplemented
         _check_compatible(self, other)
-        a, b = xr.align(self._ds, other._ds, join="outer", fill_value=0)
-        out = (a + b).sortby("patch")
+        out = None
+        if self._ds.indexes["patch"].is_monotonic_increasing:
+            out = add_aligned(self._ds, other._ds)
+        if out is None:  # other patches: align them (absent patches are zero sums)
+            a, b = xr.align(self._ds, other._ds, join="outer", fill_value=0)
+            out = (a + b).sortby("patch")
         out.attrs = dict(self._ds.attrs)
         return ShearSums(out)
 

@@ -1,0 +1,120 @@
+"""The one entry point of the image operations: a StampBatch in, the metacal images of
+every requested type out (:func:`get_metacal`), with their weights and kernels.
+
+It fills masked pixels, makes the reconvolution kernels and the fixnoise fields, and
+hands the batch to an engine (:mod:`~mcalflow.metacal.engine_fourier`,
+:mod:`~mcalflow.metacal.engine_galsim`). It knows nothing of catalogs.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from mcalflow import flags as F
+from mcalflow.config import MetacalConfig
+from mcalflow.errors import McalflowValueError
+from mcalflow.metacal.fixnoise import noise_fields
+from mcalflow.metacal.kernels import Kernels, make_kernels, psf_moments
+from mcalflow.metacal.missing import replace_masked
+from mcalflow.stamps import StampBatch
+
+
+@dataclass(frozen=True, eq=False)
+class MetacalImages:
+    """Metacal images of a batch.
+
+    Attributes
+    ----------
+    types : tuple of str
+    images : ndarray (ntypes, N, ny, nx)
+        Zero for objects with ``flags != 0``.
+    weight : ndarray (N, ny, nx)
+        Weight of the metacal images: the (filled) input weight, halved with fixnoise
+        because the added noise field doubles the variance.
+    kernels : Kernels
+    psf_mom : dict of ndarray
+        Adaptive moments of the PSF images.
+    mfrac : ndarray (N,)
+        Fraction of pixels replaced by the Gaussian model.
+    flags : ndarray (N,)
+        Object-level flags (input, PSF, mask, metacal).
+    """
+
+    types: tuple[str, ...]
+    images: np.ndarray
+    weight: np.ndarray
+    kernels: Kernels
+    psf_mom: dict
+    mfrac: np.ndarray
+    flags: np.ndarray
+
+    def image(self, mtype: str) -> np.ndarray:
+        """The ``(N, ny, nx)`` images of one type."""
+        return self.images[self.types.index(mtype)]
+
+
+def _engine(name: str):
+    if name == "galsim":
+        from mcalflow.metacal.engine_galsim import metacal_galsim
+
+        return metacal_galsim
+    if name == "fourier":
+        from mcalflow.metacal.engine_fourier import metacal_fourier
+
+        return metacal_fourier
+    raise McalflowValueError("unknown engine", name, ["galsim", "fourier"])
+
+
+def get_metacal(batch: StampBatch, config: MetacalConfig | None = None) -> MetacalImages:
+    """Make the metacal images of a batch.
+
+    Parameters
+    ----------
+    batch : StampBatch
+    config : MetacalConfig, optional
+        Kernel, step, fixnoise, seed, engine and types; defaults when omitted.
+
+    Returns
+    -------
+    MetacalImages
+    """
+    config = config or MetacalConfig()
+    flags = batch.input_flags.copy()
+    psf_mom = psf_moments(batch.psf, batch.jacobian, batch.psf_row0, batch.psf_col0)
+    flags[psf_mom["flags"] != 0] |= F.PSF_FAILURE
+    kernels = make_kernels(config.kernel, batch.psf, batch.jacobian, batch.psf_row0,
+                           batch.psf_col0, config.step, psf_mom=psf_mom)
+    flags |= kernels.flags
+
+    image, weight, mfrac, mflags = replace_masked(
+        batch.image, batch.weight, batch.bmask, batch.jacobian, batch.row0, batch.col0,
+        symmetrize=config.symmetrize_mask,
+    )
+    flags |= mflags
+    flags[mfrac > config.max_mfrac] |= F.TOO_MANY_MASKED
+
+    todo = np.flatnonzero(flags == 0)
+    noise = None
+    if config.fixnoise and len(todo):
+        noise = noise_fields(batch.weight[todo], batch.ids[todo], config.seed,
+                             None if batch.noise is None else batch.noise[todo])
+    if len(todo):
+        out, ok = _engine(config.engine)(
+            image[todo], batch.psf[todo], batch.jacobian[todo], batch.row0[todo],
+            batch.col0[todo], batch.psf_row0[todo], batch.psf_col0[todo],
+            kernels.subset(todo), config.types, config.step, noise,
+        )
+        out[:, ~ok] = 0.0
+        flags[todo[~ok]] |= F.METACAL_FAILURE
+    if len(todo) and len(todo) == len(batch):
+        images = out  # the common case: no copy of the (ntypes, N, ny, nx) stack
+    else:
+        images = np.zeros((len(config.types),) + image.shape)
+        if len(todo):
+            images[:, todo] = out
+    if config.fixnoise:
+        weight = 0.5 * weight
+    return MetacalImages(types=config.types, images=images, weight=weight, kernels=kernels,
+                         psf_mom=psf_mom, mfrac=mfrac, flags=flags)
