@@ -221,7 +221,7 @@ def _wait_for(what, timeout: float, message: str, interval: float = 0.1):
     raise AssertionError(f"timed out after {timeout:.0f} s: {message}")
 
 
-def _url_from(lines: list[str], pattern: str, proc, timeout: float = 60.0) -> str:
+def _url_from(lines: list[str], pattern: str, proc, timeout: float = 300.0) -> str:
     def found():
         if proc.poll() is not None:
             raise AssertionError("the server exited:\n" + "".join(lines))
@@ -361,12 +361,13 @@ def test_dashboard_watches_a_live_run(browser, tmp_path):
                 seen.append(int(m.group(1)))
             return len([s for s in seen if 0 < s < 48]) >= 2
 
-        _wait_for(advanced, 60, f"progress did not advance (saw {seen}):\n" + "".join(lines),
+        # generous: on a fresh machine the run may first compile numba kernels (~1 min)
+        _wait_for(advanced, 300, f"progress did not advance (saw {seen}):\n" + "".join(lines),
                   interval=0.2)
         assert seen == sorted(seen)
         link = drv_attr(browser, 'a[data-field="dask"]', "href")
         assert link.startswith("http://127.0.0.1:"), link
-        assert proc.wait(timeout=60) == 0, "".join(lines)
+        assert proc.wait(timeout=300) == 0, "".join(lines)
     finally:
         if proc.poll() is None:
             proc.terminate()

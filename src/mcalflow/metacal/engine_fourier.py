@@ -29,18 +29,23 @@ noiseless m by 3e-5 (responses amplify image errors by 1/(2 step) = 50, so w = 5
 of sigma, +-3e-5 in m). The PSF stamp is half the image's
 size, so it is oversampled ~4x and more accurate still (its transform is ~1e-4 at
 Nyquist and is divided by). Weights are Horner polynomials fitted to ``phi`` (no
-``exp`` in the loop), tabulated per row/column when a set is axis-aligned (such a set is
-interpolated in two 1-d passes, kx then ky: ~3x fewer operations). One forward
-FFT per image, noise and PSF serves every type. The three grids are interleaved so that
-one gather (6 contiguous floats per tap) serves the image and noise paths of a set and
-their PSF. The PSF rotated by ``Q`` for fixnoise needs no gather of its own when ``Q``
-is a lattice rotation (square pixels): a 90-degree rotation negates a shear,
-``Q M(g) Q^T = M(-g)``, so ``B(Q^T M(-g)^T k) = B(M(g)^T Q^T k)``, the PSF already
-gathered for the image path of the same type at the output point ``Q^T k`` (on the
-output grid); otherwise it is a second gather. Interpolation weights depend only on
-the Jacobian and the drawn range and are reused between consecutive objects that share
-them (simulations, coadd cells): the same values either way, so batch composition does
-not change an object's bits.
+``exp`` in the loop; the chain is unrolled and vectorised over a row's points),
+tabulated per row/column when a set is axis-aligned (such a set is interpolated in two
+1-d passes, kx then ky: ~3x fewer operations; ``noshear`` is that case for every WCS,
+its matrix being the identity exactly). One forward FFT per image, noise and PSF serves
+every type. The three grids are interleaved so that one gather (an 8-float lane block
+per tap, one SIMD vector: see :mod:`engine_fourier_nb`) serves the image and noise
+paths of a set and their PSF. The PSF rotated by ``Q`` for fixnoise needs no gather of
+its own when ``Q`` is a lattice rotation (square pixels): a 90-degree rotation negates
+a shear, ``Q M(g) Q^T = M(-g)``, so ``B(Q^T M(-g)^T k) = B(M(g)^T Q^T k)``, the PSF
+already gathered for the image path of the same type at the output point ``Q^T k`` (on
+the output grid); otherwise (a sheared WCS) it is a second, PSF-only gather with its
+weights and interpolant ratio tabulated per row like the sets'. Interpolation weights
+depend only on the Jacobian and the drawn range and are reused between consecutive
+objects that share them (simulations, coadd cells): the same values either way, so
+batch composition does not change an object's bits. On a real WCS every object has its
+own Jacobian and the tables are rebuilt per object (vectorised: ~0.2 ms/object of the
+0.8 ms k-space kernel on 51x51 stamps).
 
 *Precision.* The forward transforms and the output spectra / inverse transforms are
 single precision (complex64): rounding ~1e-7 relative, 2e-7 of the noise sigma in the
@@ -70,14 +75,14 @@ import numpy as np
 import scipy.fft as sfft
 
 from mcalflow.config import TYPE_SHEARS
-from mcalflow.metacal.engine_fourier_nb import KERNEL_WIDTH, metacal_spectra
+from mcalflow.metacal.engine_fourier_nb import KERNEL_WIDTH, POLY_TERMS, metacal_spectra
 from mcalflow.metacal.fixnoise import NOISE_PSF_ROTATION_DEG
 from mcalflow.metacal.kernels import Kernels
 
 #: zero-padding factor of the forward transforms (NUFFT oversampling)
 PAD_FACTOR = 2.0
-#: degree of the per-tap polynomial approximating the kernel
-POLY_DEGREE = 8
+#: degree of the per-tap polynomial approximating the kernel (a constant of the kernels)
+POLY_DEGREE = POLY_TERMS - 1
 #: objects per chunk (bounds the memory of the transforms and spectra; 16 measured fastest)
 CHUNK = 16
 #: minimum output FFT size beyond the stamp (real-space folding margin)
@@ -155,6 +160,18 @@ def _pixel_jacobian(jacobian: np.ndarray) -> np.ndarray:
 def _shear_matrix(g1: float, g2: float) -> np.ndarray:
     """GalSim's area-preserving shear matrix (reduced shear g)."""
     return np.array([[1 + g1, g2], [g2, 1 - g1]]) / np.sqrt(1 - g1 * g1 - g2 * g2)
+
+
+def _set_matrix(jinv: np.ndarray, pjac: np.ndarray, g: tuple[float, float]) -> np.ndarray:
+    """Pixel-frame ``M = J^-1 S(g) J`` of a point set, ``(N, 2, 2)``.
+
+    The identity exactly for ``g = 0`` (``noshear``): ``J^-1 J`` in floating point has
+    off-diagonal terms of ~1e-17 on a rotated WCS, which would send the set through the
+    per-point gathers instead of the exact-to-rounding two-pass interpolation.
+    """
+    if g[0] == 0.0 and g[1] == 0.0:
+        return np.broadcast_to(np.eye(2), jinv.shape).copy()
+    return jinv @ _shear_matrix(*g)[None] @ pjac
 
 
 def _rotation_matrix(deg: float) -> np.ndarray:
@@ -346,18 +363,20 @@ def _chunk(image, psf, jacobian, row0, col0, psf_row0, psf_col0, kernels, types,
         ok &= np.isfinite(kernels.image).all(axis=(1, 2))
     # run the failing objects on harmless placeholders, then zero them
     safe = ~ok
-    pjac = _pixel_jacobian(np.where(safe[:, None, None], np.eye(2)[None], jacobian))
-    image = np.where(safe[:, None, None], 0.0, image)
-    psf = np.where(safe[:, None, None], 1.0 / (py * px), psf)
-    if noise is not None:
-        noise = np.where(safe[:, None, None], 0.0, noise)
+    if safe.any():  # copies only when there is something to replace
+        jacobian = np.where(safe[:, None, None], np.eye(2)[None], jacobian)
+        image = np.where(safe[:, None, None], 0.0, image)
+        psf = np.where(safe[:, None, None], 1.0 / (py * px), psf)
+        if noise is not None:
+            noise = np.where(safe[:, None, None], 0.0, noise)
+    pjac = _pixel_jacobian(jacobian)
 
     jinv = np.linalg.inv(pjac)
     jinv_t = np.transpose(jinv, (0, 2, 1)).copy()
     rot = jinv @ _rotation_matrix(NOISE_PSF_ROTATION_DEG)[None] @ pjac
     rot_t = np.transpose(rot, (0, 2, 1)).copy()
     shears, img_out, noise_out = _point_sets(types, step, noise is not None)
-    mats = np.stack([jinv @ _shear_matrix(*g)[None] @ pjac for g in shears], axis=1)
+    mats = np.stack([_set_matrix(jinv, pjac, g) for g in shears], axis=1)
     set_mt = np.transpose(mats, (0, 1, 3, 2)).copy()
 
 
@@ -431,7 +450,8 @@ def _chunk(image, psf, jacobian, row0, col0, psf_row0, psf_col0, kernels, types,
     cols = sfft.ifft(spec, axis=2, workers=1, overwrite_x=True)[:, :, :ny]
     real = sfft.irfft(cols, n=nout, axis=3, workers=1)[..., :nx]
     ok &= ~bad & np.isfinite(real).all(axis=(0, 2, 3))
-    real[:, ~ok] = 0.0
+    if not ok.all():
+        real[:, ~ok] = 0.0
     return real, ok
 
 

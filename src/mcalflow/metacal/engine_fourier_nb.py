@@ -6,16 +6,31 @@ builds the grids and explains the method. Grids are stored "extended": the full
 margin, so a gather is a plain ``w x w`` window with no wrapping or branches.
 
 Gathers are single precision, like the transforms they read: the three interleaved
-complex channels of a node (image, noise, PSF) are 6 contiguous floats, so one gather
-serves both paths of a set; sums of 36 positive weights add ~1e-7 relative rounding, the
-same as the float32 FFTs. Weights are computed in double and stored in single; the
-per-point arithmetic (deconvolution, kernel, phases) is double.
+complex channels of a node (image, noise, PSF) are 6 contiguous floats of an 8-float
+lane block (``NLANE``; the last two are zero in the grid), so one gather serves both
+paths of a set and its 8 sums are one 256-bit vector per tap; sums of 36 positive
+weights add ~1e-7 relative rounding, the same as the float32 FFTs. Weights are computed
+in double and stored in single; the per-point arithmetic (deconvolution, kernel, phases)
+is double.
+
+*Vectorisation.* The kernel is compiled with LLVM's SLP (straight-line) vectoriser on,
+which numba leaves off by default (since numba #8705, over a miscompilation elsewhere):
+:func:`_compile_with_slp` turns it on for this dispatcher's compilations only, under
+numba's compiler lock. The lane sums then become vector FMAs, 2.1x faster with 6 lanes
+and 2.9x with 8 (measured on the 51x51 gathers; the whole kernel 1.5x on a sheared
+WCS). No reassociation: every lane is summed in source order, so the axis-aligned
+results are bitwise those of the scalar build, and elsewhere they differ by float32
+rounding (6e-8 of the largest spectrum value, where FMA contraction differs).
 """
 
 from __future__ import annotations
 
+from typing import Any
+
 import numba as nb
 import numpy as np
+from numba.core import config as _numba_config
+from numba.core.compiler_lock import global_compiler_lock
 
 #: width (grid nodes per axis) of the k-space interpolation kernel, a compile-time
 #: constant of the gathers (a fixed trip count lets LLVM unroll the tap loops: ~20%
@@ -23,6 +38,45 @@ import numpy as np
 #: 15% faster but its 6e-5 image error, amplified 1/(2 step) in the response, biases m
 #: by 2.5e-4
 KERNEL_WIDTH = 6
+#: floats per grid node: image, noise, PSF (re, im each) and two zero lanes, so that a
+#: tap's sums are one 8-float vector; a point's gathered values keep the same layout and
+#: lanes 6, 7 receive the PSF rotated for fixnoise where it is off the pixel lattice
+NLANE = 8
+#: terms of the per-tap polynomial approximating the kernel (degree 8), a compile-time
+#: constant like the width: the Horner chain is then unrolled and the row tables'
+#: evaluation vectorises over the row's points (5x faster than a run-time degree)
+POLY_TERMS = 9
+
+
+def _compile_with_slp(dispatcher: Any) -> Any:
+    """Make ``dispatcher`` compile (or load from cache) with LLVM's SLP vectoriser on.
+
+    numba reads ``config.SLP_VECTORIZE`` when it builds a pass manager, i.e. during each
+    compilation; the flag is set only while this dispatcher compiles, under numba's
+    global compiler lock (re-entrant), so no other function is compiled with it.
+    Cache entries of this dispatcher are therefore always SLP builds.
+
+    Parameters
+    ----------
+    dispatcher : numba Dispatcher
+
+    Returns
+    -------
+    The same dispatcher, whose ``compile`` is wrapped.
+    """
+    plain = dispatcher.compile
+
+    def compile_slp(sig):
+        with global_compiler_lock:
+            saved = _numba_config.SLP_VECTORIZE
+            _numba_config.SLP_VECTORIZE = 1
+            try:
+                return plain(sig)
+            finally:
+                _numba_config.SLP_VECTORIZE = saved
+
+    dispatcher.compile = compile_slp
+    return dispatcher
 
 
 @nb.njit(cache=True, inline="always")
@@ -48,17 +102,6 @@ def _weights(t, coeffs, out):
 
 
 @nb.njit(cache=True, inline="always")
-def _uhat(k, table, dk):
-    """Tabulated 1-d Fourier transform of the x interpolant at ``|k|`` (linear interp)."""
-    u = abs(k) / dk
-    j = int(u)
-    if j >= table.shape[0] - 1:
-        return 0.0
-    f = u - j
-    return table[j] * (1.0 - f) + table[j + 1] * f
-
-
-@nb.njit(cache=True, inline="always")
 def _put_row(out, row, mrow, ix, nout, nyq_sum, z):
     """Add one drawn k value to an rfft2 half plane ``out``, wrapping beyond Nyquist."""
     nyq = nout // 2
@@ -73,16 +116,17 @@ def _put_row(out, row, mrow, ix, nout, nyq_sum, z):
 
 
 @nb.njit(cache=True, inline="always")
-def _gather6(g, y0, x0, wxt, wyt, ix, out):
-    """``out[:] = sum_{r,c} wy[r] wx[c] g[y0 + r, x0 + c, 0:6]``: a node's 3 channels.
+def _gather8(g, y0, x0, wxt, wyt, ix, out):
+    """``out[:] = sum_{r,c} wy[r] wx[c] g[y0 + r, x0 + c, 0:8]``: a node's 8 lanes.
 
     ``g`` is one float32 grid (re, im of each channel adjacent) and the weights of
-    point ``ix`` are ``wxt[tap, ix]``, ``wyt[tap, ix]`` (row tables).
+    point ``ix`` are ``wxt[tap, ix]``, ``wyt[tap, ix]`` (row tables). Eight scalar
+    accumulators, summed in source order (SLP makes them one vector).
     """
     w = KERNEL_WIDTH
-    a0 = a1 = a2 = a3 = a4 = a5 = np.float32(0.0)
+    a0 = a1 = a2 = a3 = a4 = a5 = a6 = a7 = np.float32(0.0)
     for r in range(w):
-        s0 = s1 = s2 = s3 = s4 = s5 = np.float32(0.0)
+        s0 = s1 = s2 = s3 = s4 = s5 = s6 = s7 = np.float32(0.0)
         yy = y0 + r
         for c in range(w):
             wc = wxt[c, ix]
@@ -93,6 +137,8 @@ def _gather6(g, y0, x0, wxt, wyt, ix, out):
             s3 += wc * g[yy, xx, 3]
             s4 += wc * g[yy, xx, 4]
             s5 += wc * g[yy, xx, 5]
+            s6 += wc * g[yy, xx, 6]
+            s7 += wc * g[yy, xx, 7]
         wr = wyt[r, ix]
         a0 += wr * s0
         a1 += wr * s1
@@ -100,65 +146,124 @@ def _gather6(g, y0, x0, wxt, wyt, ix, out):
         a3 += wr * s3
         a4 += wr * s4
         a5 += wr * s5
+        a6 += wr * s6
+        a7 += wr * s7
     out[0] = a0
     out[1] = a1
     out[2] = a2
     out[3] = a3
     out[4] = a4
     out[5] = a5
+    out[6] = a6
+    out[7] = a7
 
 
 @nb.njit(cache=True, inline="always")
-def _gather_psf(g, y0, x0, wx, wy):
-    """The PSF channel (floats 4, 5) alone at one point, weights ``wx``, ``wy``."""
-    w = KERNEL_WIDTH
-    a0 = a1 = np.float32(0.0)
-    for r in range(w):
-        s0 = s1 = np.float32(0.0)
-        yy = y0 + r
-        for c in range(w):
-            wc = wx[c]
-            s0 += wc * g[yy, x0 + c, 4]
-            s1 += wc * g[yy, x0 + c, 5]
-        a0 += wy[r] * s0
-        a1 += wy[r] * s1
-    return complex(a0, a1)
+def _horner_rows(frac, lo, hi, coeffs, wt):
+    """``wt[tap, ix]`` = tap polynomial at ``frac[ix]`` for ``lo <= ix <= hi`` (Horner in
+    double, stored as wt's type).
+
+    The points are innermost and the chain's length is the constant ``POLY_TERMS``, so
+    the loop vectorises over the row (the same values as :func:`_weights`).
+    """
+    for tap in range(KERNEL_WIDTH):
+        for ix in range(lo, hi + 1):
+            x = frac[ix]
+            acc = coeffs[0, tap]
+            for d in range(1, POLY_TERMS):
+                acc = acc * x + coeffs[d, tap]
+            wt[tap, ix] = acc
 
 
 @nb.njit(cache=True, inline="always")
-def _row_weights(m0, m1, ky, h, dk_out, inv_d, coeffs, off, i0, frac, acc, wt):
+def _row_weights(m0, m1, ky, h, dk_out, inv_d, coeffs, off, i0, frac, wt):
     """Kernel weights along one output row for the coordinate ``q = m0 kx + m1 ky``.
 
     ``i0[ix]`` is the first grid node (plus ``off``) and ``wt[tap, ix]`` the weight of
     node ``i0 + tap`` at ``kx = ix dk_out``: the polynomials of :func:`_weights`,
-    evaluated in double (``acc``) with the row's points innermost so that they vectorise.
+    evaluated in double with the row's points innermost so that they vectorise.
     """
-    deg = coeffs.shape[0]
-    w = coeffs.shape[1]
+    w = KERNEL_WIDTH
     for ix in range(h + 1):
         t = (m0 * (ix * dk_out) + m1 * ky) * inv_d
         j = np.ceil(t - 0.5 * w)
         frac[ix] = t - j - 0.5 * w + 0.5
         i0[ix] = int(j) + off
-    for tap in range(w):
-        c0 = coeffs[0, tap]
-        for ix in range(h + 1):
-            acc[ix] = c0
-        for d in range(1, deg):
-            cd = coeffs[d, tap]
-            for ix in range(h + 1):
-                acc[ix] = acc[ix] * frac[ix] + cd
-        for ix in range(h + 1):
-            wt[tap, ix] = acc[ix]
+    _horner_rows(frac, 0, h, coeffs, wt)
+
+
+@nb.njit(cache=True, inline="always")
+def _rot_row_weights(mt, rot_t, ky, lo, hi, dk_out, inv_d, coeffs, ox, oy, x0, y0, fx, fy,
+                     wx, wy):
+    """Kernel weights of the rotated-PSF points ``p = Q^T M^T k`` along one output row.
+
+    ``x0[ix]``, ``y0[ix]`` are the first grid nodes (plus ``ox``, ``oy``) and ``wx[tap,
+    ix]``, ``wy[tap, ix]`` the weights at ``kx = ix dk_out`` for ``lo <= ix <= hi`` (the
+    row's points inside the PSF maxk); ``p`` is evaluated as ``Q^T (M^T k)``.
+    """
+    w = KERNEL_WIDTH
+    for ix in range(lo, hi + 1):
+        kx = ix * dk_out
+        qx = mt[0, 0] * kx + mt[0, 1] * ky
+        qy = mt[1, 0] * kx + mt[1, 1] * ky
+        tx = (rot_t[0, 0] * qx + rot_t[0, 1] * qy) * inv_d
+        ty = (rot_t[1, 0] * qx + rot_t[1, 1] * qy) * inv_d
+        jx = np.ceil(tx - 0.5 * w)
+        jy = np.ceil(ty - 0.5 * w)
+        fx[ix] = tx - jx - 0.5 * w + 0.5
+        fy[ix] = ty - jy - 0.5 * w + 0.5
+        x0[ix] = int(jx) + ox
+        y0[ix] = int(jy) + oy
+    _horner_rows(fx, lo, hi, coeffs, wx)
+    _horner_rows(fy, lo, hi, coeffs, wy)
+
+
+@nb.njit(cache=True, inline="always")
+def _uhat_ratio_row(mt, rot_t, ky, lo, hi, dk_out, table, dk, out, jtab, ftab, vtab):
+    """``U(q) / U(Q^T q)`` along one output row (NaN where the denominator vanishes).
+
+    The interpolant factor of the off-lattice noise path, ``q = M^T k``, with ``U`` the
+    tabulated 1-d transform of the x interpolant (linear interpolation in ``|k|``, zero
+    beyond the table) at each of the four coordinates. It depends on the geometry only
+    and is tabulated with the weights, for ``lo <= ix <= hi``. Three loops (positions,
+    table reads, ratio) so that the table reads vectorise as gathers; ``jtab``, ``ftab``,
+    ``vtab`` (4, > hi) are scratch.
+    """
+    lim = table.shape[0] - 1
+    for ix in range(lo, hi + 1):
+        kx = ix * dk_out
+        qx = mt[0, 0] * kx + mt[0, 1] * ky
+        qy = mt[1, 0] * kx + mt[1, 1] * ky
+        px = rot_t[0, 0] * qx + rot_t[0, 1] * qy
+        py = rot_t[1, 0] * qx + rot_t[1, 1] * qy
+        for c in range(4):
+            k = qx if c == 0 else (qy if c == 1 else (px if c == 2 else py))
+            u = abs(k) / dk
+            inside = u < lim
+            us = u if inside else 0.0
+            j = int(us)
+            jtab[c, ix] = j
+            ftab[c, ix] = (us - j) if inside else np.nan  # NaN: beyond the table
+    for c in range(4):
+        for ix in range(lo, hi + 1):
+            j = jtab[c, ix]
+            f = ftab[c, ix]
+            v = table[j] * (1.0 - f) + table[j + 1] * f
+            vtab[c, ix] = v if f == f else 0.0
+    for ix in range(lo, hi + 1):
+        num = vtab[0, ix] * vtab[1, ix]
+        dd = vtab[2, ix] * vtab[3, ix]
+        out[ix] = num / dd if dd != 0.0 else np.nan
 
 
 @nb.njit(cache=True, inline="always")
 def _two_pass(grid, h, hmax, tab_x, tab_y, tab_x0, tab_y0, xrows, vals):
-    """All 3 channels of an axis-aligned set on the drawn half plane, in two passes.
+    """All lanes of an axis-aligned set on the drawn half plane, in two passes.
 
     The ``w x w`` gather factorises: interpolate in kx on every grid row the set
     reaches, then in ky: ~3x fewer operations than per-point gathers (same sums
-    otherwise). ``vals[iy, ix, :]`` receives the 6 floats of point ``(ix, iy)``.
+    otherwise). ``vals[iy, ix, :]`` receives the 8 lanes of point ``(ix, iy)`` (lanes
+    6, 7 are the grid's zeros until the rotated PSF is gathered there).
     """
     w = KERNEL_WIDTH
     ylo = tab_y0[hmax - h]
@@ -169,7 +274,7 @@ def _two_pass(grid, h, hmax, tab_x, tab_y, tab_x0, tab_y0, xrows, vals):
     for yy in range(ylo, yhi + w):
         for ix in range(h + 1):
             x0 = tab_x0[ix]
-            s0 = s1 = s2 = s3 = s4 = s5 = np.float32(0.0)
+            s0 = s1 = s2 = s3 = s4 = s5 = s6 = s7 = np.float32(0.0)
             for c in range(w):
                 wc = tab_x[ix, c]
                 s0 += wc * grid[yy, x0 + c, 0]
@@ -178,16 +283,20 @@ def _two_pass(grid, h, hmax, tab_x, tab_y, tab_x0, tab_y0, xrows, vals):
                 s3 += wc * grid[yy, x0 + c, 3]
                 s4 += wc * grid[yy, x0 + c, 4]
                 s5 += wc * grid[yy, x0 + c, 5]
+                s6 += wc * grid[yy, x0 + c, 6]
+                s7 += wc * grid[yy, x0 + c, 7]
             xrows[yy, ix, 0] = s0
             xrows[yy, ix, 1] = s1
             xrows[yy, ix, 2] = s2
             xrows[yy, ix, 3] = s3
             xrows[yy, ix, 4] = s4
             xrows[yy, ix, 5] = s5
+            xrows[yy, ix, 6] = s6
+            xrows[yy, ix, 7] = s7
     for iy in range(hmax - h, hmax + h + 1):
         y0 = tab_y0[iy]
         for ix in range(h + 1):
-            s0 = s1 = s2 = s3 = s4 = s5 = np.float32(0.0)
+            s0 = s1 = s2 = s3 = s4 = s5 = s6 = s7 = np.float32(0.0)
             for r in range(w):
                 wr = tab_y[iy, r]
                 yr = y0 + r
@@ -197,12 +306,16 @@ def _two_pass(grid, h, hmax, tab_x, tab_y, tab_x0, tab_y0, xrows, vals):
                 s3 += wr * xrows[yr, ix, 3]
                 s4 += wr * xrows[yr, ix, 4]
                 s5 += wr * xrows[yr, ix, 5]
+                s6 += wr * xrows[yr, ix, 6]
+                s7 += wr * xrows[yr, ix, 7]
             vals[iy, ix, 0] = s0
             vals[iy, ix, 1] = s1
             vals[iy, ix, 2] = s2
             vals[iy, ix, 3] = s3
             vals[iy, ix, 4] = s4
             vals[iy, ix, 5] = s5
+            vals[iy, ix, 6] = s6
+            vals[iy, ix, 7] = s7
 
 
 # contraction (FMA) only: no reassociation, so every sum is evaluated in source order and
@@ -240,7 +353,7 @@ def metacal_spectra(
         Deapodised rfft2 half planes of the images, noise fields and distinct PSFs;
         object ``i``'s PSF is ``psf[psf_index[i]]``. Each object's channels are
         interleaved and periodically extended by :func:`_extend` into one reused
-        ``(ey_n, ex_n, 6)`` float32 grid just before its gathers (it stays in cache).
+        ``(ey_n, ex_n, NLANE)`` float32 grid just before its gathers (it stays in cache).
     npad : int
         Size of the padded transforms.
     ey_n, ex_n : int
@@ -296,40 +409,68 @@ def metacal_spectra(
     nsets = set_mt.shape[1]
     w = coeffs.shape[1]
     hmax = kern.shape[2] - 1
-    vx = np.empty(w, np.float32)
-    vy = np.empty(w, np.float32)
     dk_out = 2.0 * np.pi / nout
     inv_d = 1.0 / dgrid
-    grid = np.empty((ey_n, ex_n, 6), np.float32)
+    grid = np.zeros((ey_n, ex_n, NLANE), np.float32)  # lanes 6, 7 stay zero
     span = 2 * (oy + ox) + 2
     wrap = np.empty(2 * span + 1, np.int64)  # v mod npad without integer division
     for v in range(-span, span + 1):
         wrap[v + span] = v % npad
-    # gathered values of every set on the drawn half plane (6 floats per point)
-    vals = np.zeros((nsets, 2 * hmax + 1, hmax + 1, 6), np.float32)
+    # gathered values of every set on the drawn half plane (8 lanes per point)
+    vals = np.zeros((nsets, 2 * hmax + 1, hmax + 1, NLANE), np.float32)
     # axis-aligned sets (q_x from kx only, q_y from ky only): weights tabulated per
     # column and row, interpolated in two passes
     tab_x = np.empty((nsets, hmax + 1, w), np.float32)
     tab_y = np.empty((nsets, 2 * hmax + 1, w), np.float32)
     tab_x0 = np.empty((nsets, hmax + 1), np.int64)
     tab_y0 = np.empty((nsets, 2 * hmax + 1), np.int64)
-    xrows = np.empty((ey_n, hmax + 1, 6), np.float32)
+    xrows = np.empty((ey_n, hmax + 1, NLANE), np.float32)
     # other sets: weights per point, in row tables
     rx0 = np.empty((nsets, 2 * hmax + 1, hmax + 1), np.int64)
     ry0 = np.empty((nsets, 2 * hmax + 1, hmax + 1), np.int64)
     rfrac = np.empty(hmax + 1)
-    racc = np.empty(hmax + 1)
     rwx = np.empty((nsets, 2 * hmax + 1, w, hmax + 1), np.float32)
     rwy = np.empty((nsets, 2 * hmax + 1, w, hmax + 1), np.float32)
+    # off-lattice noise path: weights of the rotated-PSF points and the interpolant
+    # ratio, tabulated per row like the sets' (they depend on the geometry only)
+    ex0 = np.empty((nsets, 2 * hmax + 1, hmax + 1), np.int64)
+    ey0 = np.empty((nsets, 2 * hmax + 1, hmax + 1), np.int64)
+    efx = np.empty(hmax + 1)
+    efy = np.empty(hmax + 1)
+    ewx = np.empty((nsets, 2 * hmax + 1, w, hmax + 1), np.float32)
+    ewy = np.empty((nsets, 2 * hmax + 1, w, hmax + 1), np.float32)
+    uratio = np.ones((nsets, 2 * hmax + 1, hmax + 1))
+    # per set and row: the columns inside the PSF maxk circle
+    rlo = np.zeros((nsets, 2 * hmax + 1), np.int64)
+    rhi = np.zeros((nsets, 2 * hmax + 1), np.int64)
+    ujtab = np.empty((4, hmax + 1), np.int64)
+    uftab = np.empty((4, hmax + 1))
+    uvtab = np.empty((4, hmax + 1))
     for i in range(half.shape[0]):
         _extend(img[i], noise[i] if has_noise else img[i], psf[psf_index[i]], has_noise,
                 npad, oy, ox, wrap, span, grid)
         h = half[i]
         new_weights = i == 0 or not same_geometry[i]
+        kmax2 = maxk2[i]
         # pass 1: gathers
         for s in range(nsets):
             if set_img_out[s] < 0 and (set_noise_out[s] < 0 or not has_noise):
                 continue
+            # the row ranges inside the PSF maxk circle, |J^-T M^T k| <= maxk, for both
+            # passes (pass 2 reads these, so both see the same end points)
+            _circle_rows(jinv_t[i], set_mt[i, s], kmax2, dk_out, h, hmax, rlo[s], rhi[s])
+            # off-lattice noise path: tables of whole rows (a range from the maxk
+            # circle measured slower: the row loops vectorise from column 0)
+            if new_weights and has_noise and set_noise_out[s] >= 0 and not fused[i]:
+                for iy in range(hmax - h, hmax + h + 1):
+                    ky = (iy - hmax) * dk_out
+                    _rot_row_weights(set_mt[i, s], rot_t[i], ky, 0, h, dk_out, inv_d,
+                                     coeffs, ox, oy, ex0[s, iy], ey0[s, iy], efx, efy,
+                                     ewx[s, iy], ewy[s, iy])
+                    if use_uhat[i]:
+                        _uhat_ratio_row(set_mt[i, s], rot_t[i], ky, 0, h, dk_out,
+                                        uhat_table, uhat_dk, uratio[s, iy], ujtab, uftab,
+                                        uvtab)
             ma, mb = set_mt[i, s, 0, 0], set_mt[i, s, 0, 1]
             mc, md = set_mt[i, s, 1, 0], set_mt[i, s, 1, 1]
             if mb == 0.0 and mc == 0.0:
@@ -347,28 +488,22 @@ def metacal_spectra(
                 if new_weights:
                     ky = (iy - hmax) * dk_out
                     _row_weights(ma, mb, ky, h, dk_out, inv_d, coeffs, ox, rx0[s, iy],
-                                 rfrac, racc, rwx[s, iy])
+                                 rfrac, rwx[s, iy])
                     _row_weights(mc, md, ky, h, dk_out, inv_d, coeffs, oy, ry0[s, iy],
-                                 rfrac, racc, rwy[s, iy])
-                for ix in range(h + 1):
-                    _gather6(grid, ry0[s, iy, ix], rx0[s, iy, ix], rwx[s, iy], rwy[s, iy],
+                                 rfrac, rwy[s, iy])
+                # only the points inside the maxk are read, unless the lattice noise
+                # path reads this set at rotated points
+                lo, hi = (0, h) if fused[i] else (rlo[s, iy], rhi[s, iy])
+                for ix in range(lo, hi + 1):
+                    _gather8(grid, ry0[s, iy, ix], rx0[s, iy, ix], rwx[s, iy], rwy[s, iy],
                              ix, vals[s, iy, ix])
         # pass 2: deconvolve, reconvolve, centre, accumulate
-        kmax2 = maxk2[i]
         for s in range(nsets):
             ti = set_img_out[s]
             tn = set_noise_out[s] if has_noise else -1
             if ti < 0 and tn < 0:
                 continue
             se = img_set[tn] if tn >= 0 else 0
-            # |J^-T M^T k|^2 = p00 kx^2 + 2 p01 kx ky + p11 ky^2: the PSF maxk circle
-            a00 = jinv_t[i, 0, 0] * set_mt[i, s, 0, 0] + jinv_t[i, 0, 1] * set_mt[i, s, 1, 0]
-            a01 = jinv_t[i, 0, 0] * set_mt[i, s, 0, 1] + jinv_t[i, 0, 1] * set_mt[i, s, 1, 1]
-            a10 = jinv_t[i, 1, 0] * set_mt[i, s, 0, 0] + jinv_t[i, 1, 1] * set_mt[i, s, 1, 0]
-            a11 = jinv_t[i, 1, 0] * set_mt[i, s, 0, 1] + jinv_t[i, 1, 1] * set_mt[i, s, 1, 1]
-            p00 = a00 * a00 + a10 * a10
-            p01 = a00 * a01 + a10 * a11
-            p11 = a01 * a01 + a11 * a11
             for iy in range(hmax - h, hmax + h + 1):
                 jy = iy - hmax
                 ky = jy * dk_out
@@ -376,7 +511,7 @@ def metacal_spectra(
                 # both land on the Nyquist row (summed, as GalSim wraps)
                 row = jy % nout
                 mrow = (-jy) % nout
-                lo, hi = _inside(p00, p01 * ky, p11 * ky * ky - kmax2, dk_out, h)
+                lo, hi = rlo[s, iy], rhi[s, iy]
                 if ti >= 0:
                     nbad = _image_path(vals[s], kern[i], ph_img_x[i, s], ph_img_y[i, s, iy],
                                        out[ti, i], iy, row, mrow, lo, hi, nout, nyq_sum)
@@ -391,12 +526,33 @@ def metacal_spectra(
                         nyq_sum)
                 else:
                     nbad = _noise_path_offlattice(
-                        vals[s], grid, set_mt[i, s], rot_t[i], kern[i], ph_n_x[i, s],
-                        ph_n_y[i, s, iy], out[tn, i], iy, ky, row, mrow, lo, hi, nout,
-                        nyq_sum, coeffs, inv_d, ox, oy, dk_out, use_uhat[i], uhat_table,
-                        uhat_dk, vx, vy)
+                        vals[s], grid, ex0[s, iy], ey0[s, iy], ewx[s, iy], ewy[s, iy],
+                        uratio[s, iy], use_uhat[i], kern[i], ph_n_x[i, s], ph_n_y[i, s, iy],
+                        out[tn, i], iy, row, mrow, lo, hi, nout, nyq_sum)
                 if nbad:
                     bad[i] = True
+
+
+metacal_spectra = _compile_with_slp(metacal_spectra)
+
+
+@nb.njit(cache=True, inline="always")
+def _circle_rows(jinv_t, mt, kmax2, dk, h, hmax, lo, hi):
+    """Per output row ``iy``: the columns ``lo[iy]..hi[iy]`` inside the PSF maxk circle.
+
+    ``|J^-T M^T k|^2 = p00 kx^2 + 2 p01 kx ky + p11 ky^2 <= kmax2`` for the set ``M^T``
+    (``lo > hi``: none), rows ``hmax - h .. hmax + h``.
+    """
+    a00 = jinv_t[0, 0] * mt[0, 0] + jinv_t[0, 1] * mt[1, 0]
+    a01 = jinv_t[0, 0] * mt[0, 1] + jinv_t[0, 1] * mt[1, 1]
+    a10 = jinv_t[1, 0] * mt[0, 0] + jinv_t[1, 1] * mt[1, 0]
+    a11 = jinv_t[1, 0] * mt[0, 1] + jinv_t[1, 1] * mt[1, 1]
+    p00 = a00 * a00 + a10 * a10
+    p01 = a00 * a01 + a10 * a11
+    p11 = a01 * a01 + a11 * a11
+    for iy in range(hmax - h, hmax + h + 1):
+        ky = (iy - hmax) * dk
+        lo[iy], hi[iy] = _inside(p00, p01 * ky, p11 * ky * ky - kmax2, dk, h)
 
 
 @nb.njit(cache=True, inline="always")
@@ -497,32 +653,45 @@ def _noise_path_lattice(vals, vals_e, rot, kern, phx, phy, out, iy, jy, hmax, ro
 
 
 @nb.njit(cache=True, inline="always")
-def _noise_path_offlattice(vals, grid, mt, rot_t, kern, phx, phy, out, iy, ky, row, mrow, lo,
-                           hi, nout, nyq_sum, coeffs, inv_d, ox, oy, dk_out, use_uhat,
-                           uhat_table, uhat_dk, vx, vy):
-    """``C conj(E) / |E|^2 K`` on one row, ``E = B(Q^T q)`` a second gather."""
+def _gather_psf(g, y0, x0, wxt, wyt, ix):
+    """The PSF channel (lanes 4, 5) alone at point ``ix`` of a row table."""
+    w = KERNEL_WIDTH
+    a0 = a1 = np.float32(0.0)
+    for r in range(w):
+        s0 = s1 = np.float32(0.0)
+        yy = y0 + r
+        for c in range(w):
+            wc = wxt[c, ix]
+            s0 += wc * g[yy, x0 + c, 4]
+            s1 += wc * g[yy, x0 + c, 5]
+        wr = wyt[r, ix]
+        a0 += wr * s0
+        a1 += wr * s1
+    return complex(a0, a1)
+
+
+@nb.njit(cache=True, inline="always")
+def _noise_path_offlattice(vals, grid, ex0, ey0, ewx, ewy, uratio, use_uhat, kern, phx, phy,
+                           out, iy, row, mrow, lo, hi, nout, nyq_sum):
+    """``C conj(E) / |E|^2 K`` on one row, ``E = B(Q^T q)`` a second gather.
+
+    The gather's weights (``ex0``, ``ey0``, ``ewx``, ``ewy``) and the interpolant ratio
+    ``uratio`` (NaN: vanishing denominator) are the row's tables.
+    """
     nbad = 0
     for ix in range(lo, hi + 1):
-        kx = ix * dk_out
-        qx = mt[0, 0] * kx + mt[0, 1] * ky
-        qy = mt[1, 0] * kx + mt[1, 1] * ky
-        px = rot_t[0, 0] * qx + rot_t[0, 1] * qy
-        py = rot_t[1, 0] * qx + rot_t[1, 1] * qy
-        x1 = _weights(px * inv_d, coeffs, vx) + ox
-        y1 = _weights(py * inv_d, coeffs, vy) + oy
-        e = _gather_psf(grid, y1, x1, vx, vy)
+        e = _gather_psf(grid, ey0[ix], ex0[ix], ewx, ewy, ix)
         den = e.real * e.real + e.imag * e.imag
         if den == 0.0:
             nbad += 1
             continue
         z = e.conjugate() * (1.0 / den) * kern[iy, ix]
         if use_uhat:
-            num = _uhat(qx, uhat_table, uhat_dk) * _uhat(qy, uhat_table, uhat_dk)
-            dd = _uhat(px, uhat_table, uhat_dk) * _uhat(py, uhat_table, uhat_dk)
-            if dd == 0.0:
+            ratio = uratio[ix]
+            if ratio != ratio:
                 nbad += 1
                 continue
-            z *= num / dd
+            z *= ratio
         _put_row(out, row, mrow, ix, nout, nyq_sum,
                  complex(vals[iy, ix, 2], vals[iy, ix, 3]) * z * phx[ix] * phy)
     return nbad
