@@ -24,18 +24,11 @@ INSTALL_HINT = "pip install 'mcalflow[dashboard]' (or: pip install panel)"
 TITLE = "mcalflow dashboard"
 
 
-def require_panel(preload: bool = False) -> None:
-    """Raise :class:`DashboardError` with the install hint when Panel is not installed.
-
-    With ``preload`` the page's modules (Panel, Bokeh: ~3 s) are imported in a background
-    thread now, while the caller starts its cluster, instead of when the page is served.
-    """
+def require_panel() -> None:
+    """Raise :class:`DashboardError` with the install hint when Panel is not installed."""
     if importlib.util.find_spec("panel") is None:
         raise DashboardError(f"the dashboard needs Panel, which is not installed: "
                              f"{INSTALL_HINT}")
-    if preload:
-        threading.Thread(target=importlib.import_module, args=("mcalflow.dashboard.app",),
-                         name="mcalflow-dashboard-import", daemon=True).start()
 
 
 def free_port(address: str = "127.0.0.1") -> int:

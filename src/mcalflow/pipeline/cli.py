@@ -78,13 +78,16 @@ def _run(args: argparse.Namespace) -> int:
         if args.dashboard:  # Panel is there, or one error line before any work
             from mcalflow.dashboard.server import require_panel
 
-            require_panel(preload=True)
+            require_panel()
         # imported before the cluster thread starts: two threads importing dask's modules
         # at once can meet one half-initialised (an ImportError, seen in fresh processes)
         from mcalflow.pipeline.plan import open_inputs, plan_run
         from mcalflow.pipeline.report import format_summary
         from mcalflow.pipeline.run import run_survey
         from mcalflow.pipeline.warmup import warm_kernels
+
+        if args.dashboard:  # Panel and Bokeh (~3 s), here for the same reason
+            import mcalflow.dashboard.app  # noqa: F401
 
         # the workers spawn and import while this process checks the options, reads the
         # inputs' headers and loads its kernels; a run refused meanwhile prints only its
