@@ -17,7 +17,7 @@ from dataclasses import dataclass
 import dask.bag as db
 import numpy as np
 
-from mcalflow.errors import InputNotFoundError, RunError
+from mcalflow.errors import InputNotFoundError, McalflowError, RunError
 from mcalflow.io.catalog import part_name
 from mcalflow.io.fingerprint import fingerprint
 from mcalflow.io.inputs import expand_inputs, open_input
@@ -180,7 +180,7 @@ def _checked(source):
     worker logs no traceback for what is one line for the user)."""
     try:
         return source.check_layout()
-    except (ValueError, OSError) as err:
+    except (McalflowError, OSError) as err:
         return err
 
 
