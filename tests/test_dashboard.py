@@ -346,8 +346,12 @@ def test_dashboard_watches_a_live_run(browser, tmp_path):
     meds = str(tmp_path / "big.fits")
     write_meds(meds, _batch(N, repeat=6))  # 384 objects, 48 parts
     out = tmp_path / "live"
+    # the GalSim engine (~30 ms per object) keeps the run on the page for ~10 s whatever
+    # the kernel caches hold: with warm caches the Fourier engine measured all 384 objects
+    # in ~3 s, before the page had rendered once
     proc, lines = _serve(["run", meds, "--out", str(out), "--workers", "1", "--batch-size",
-                          "8", "--npatch", "8", "--dashboard", "--no-progress"])
+                          "8", "--npatch", "8", "--engine", "galsim", "--dashboard",
+                          "--no-progress"])
     try:
         url = _url_from(lines, r"calibration dashboard (http://\S+)", proc)
         assert any("dask: 1 workers, dashboard" in line for line in lines)  # printed beside
