@@ -67,7 +67,10 @@ def test_rotated_members_are_rotations_of_the_galaxy():
     from mcalflow.sims.render import draw_object, render_noiseless
 
     # rotating an image sheared by g by 90 degrees gives the rotated galaxy sheared by -g
-    cfg = SimConfig(n=3, seed=5, shear=(0.05, -0.03), paired=True, rotate=True)
+    # (GalSim's drawImage, to use a round PSF; tests/test_kdraw.py checks the k-space
+    # renderer's rotated members against it)
+    cfg = SimConfig(n=3, seed=5, shear=(0.05, -0.03), paired=True, rotate=True,
+                    renderer="galsim")
     plus, minus_rot, plus_rot = Member("plus"), Member("minus_rot", -1, False, True), \
         Member("plus_rot", 1, False, True)
     for k in range(3):

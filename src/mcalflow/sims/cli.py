@@ -60,6 +60,9 @@ def design_arguments(p: argparse.ArgumentParser, kind: str,
     if kind == "bdk":
         p.add_argument("--stars", type=float, default=0.0, help="fraction of stars (e.g. 0.1)")
         p.add_argument("--no-knots", action="store_true", help="smooth disks without knots")
+        p.add_argument("--renderer", choices=("kspace", "galsim"), default="kspace",
+                       help="k-space renderer (default; equal to GalSim's drawImage to "
+                            "< 1e-4 sigma) or GalSim's drawImage")
     else:
         p.add_argument("--catalog", action="append", default=None, metavar="FILE",
                        help="RealGalaxyCatalog file (repeatable; default the shared ones)")
@@ -83,7 +86,7 @@ def sim_config(args: argparse.Namespace, *, paired: bool, preselect: float | Non
 
     kw = {}
     if args.kind == "bdk":
-        kw.update(stars=args.stars, knots=not args.no_knots)
+        kw.update(stars=args.stars, knots=not args.no_knots, renderer=args.renderer)
     else:
         if args.catalog:
             cdir = args.catalog_dir or str(Path(args.catalog[0]).parent)

@@ -7,6 +7,9 @@ from dataclasses import asdict, dataclass, field
 from mcalflow.sims.design import Member, design_members
 
 KINDS = ("bdk", "rg")
+#: how BDK stamps are drawn: the k-space renderer (mcalflow.sims.kdraw) or GalSim's
+#: drawImage; RG galaxies are always drawn by GalSim
+RENDERERS = ("kspace", "galsim")
 
 #: default noise level and flux rescaling of the BDK/RG sims (see docs/sims.md)
 DEFAULT_NOISE_SIGMA = 1.0
@@ -54,6 +57,9 @@ class SimConfig:
         RealGalaxyCatalog (file, dir) pairs for RG; empty means the shared ones.
     patch_size : int
         Galaxies per jackknife patch (``patch = id // patch_size``).
+    renderer : {"kspace", "galsim"} or None
+        How BDK stamps are drawn (default ``"kspace"``: :mod:`mcalflow.sims.kdraw`,
+        tested equal to GalSim's drawImage); RG needs ``"galsim"`` (its default).
     """
 
     kind: str = "bdk"
@@ -78,6 +84,7 @@ class SimConfig:
     field_gmax: float = 0.08
     catalogs: tuple[tuple[str, str], ...] = field(default_factory=tuple)
     patch_size: int = 1
+    renderer: str | None = None
 
     def __post_init__(self):
         if self.kind not in KINDS:
@@ -92,6 +99,12 @@ class SimConfig:
                 raise ValueError(f"{name} must be in [0, 1] (got {getattr(self, name)!r})")
         if self.n < 0 or self.noise_sigma < 0 or self.patch_size < 1:
             raise ValueError("n and noise_sigma must be >= 0, patch_size >= 1")
+        if self.renderer is None:
+            object.__setattr__(self, "renderer", "kspace" if self.kind == "bdk" else "galsim")
+        if self.renderer not in RENDERERS:
+            raise ValueError(f"renderer must be one of {RENDERERS} (got {self.renderer!r})")
+        if self.kind == "rg" and self.renderer != "galsim":
+            raise ValueError("RG galaxies are drawn by GalSim only (renderer='galsim')")
         design_members(self.paired, self.negate_noise, self.rotate)  # validates
 
     @property

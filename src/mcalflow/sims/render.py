@@ -25,6 +25,7 @@ from mcalflow.sims.galaxies import (
     build_bdk_components,
     draw_bdk,
 )
+from mcalflow.sims.kdraw import render_bdk, rotation_matrix, shear_matrix
 from mcalflow.sims.paths import shared_file
 from mcalflow.sims.psf import bdk_psf, draw_psf_image, draw_zernikes, rg_psf
 
@@ -123,12 +124,21 @@ def member_offset(obj: ObjectDraw, member: Member) -> tuple[float, float]:
 def render_noiseless(cfg: SimConfig, obj: ObjectDraw, member: Member,
                      psf: galsim.GSObject | None = None) -> np.ndarray:
     """The noiseless, unmasked image of one member (pixel response included)."""
+    g1, g2 = obj.shear
+    if cfg.renderer == "kspace":
+        if psf is not None:
+            raise ValueError("the k-space renderer draws the simulation's own PSF; use "
+                             "renderer='galsim' to draw with another")
+        t = shear_matrix(member.sign * g1, member.sign * g2)
+        if member.rotate:
+            t = t @ rotation_matrix(np.pi / 2)
+        return render_bdk(obj.params, t, member_offset(obj, member), cfg.box_size, cfg.scale,
+                          cfg.noise_sigma)
     if cfg.kind == "bdk":
         parts = build_bdk_components(obj.params)
     else:
         parts = [_rg_source(cfg.catalogs).build(obj.params)]
     psf = _psf_profile(obj) if psf is None else psf
-    g1, g2 = obj.shear
     image = galsim.ImageD(cfg.box_size, cfg.box_size, scale=cfg.scale)
     for gal in parts:
         if member.rotate:
@@ -234,7 +244,7 @@ def render_object(cfg: SimConfig, obj: ObjectDraw, members: list[Member],
         ``{member name: MemberStamp}``.
     """
     models = {} if models is None else models
-    psf_prof = _psf_profile(obj)
+    psf_prof = None if cfg.renderer == "kspace" else _psf_profile(obj)
     psf_img = psf_image(cfg, obj)
     noise, fix = noise_fields(cfg, obj.index)
     centre = (cfg.box_size - 1) / 2.0

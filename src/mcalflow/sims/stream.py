@@ -44,7 +44,7 @@ from mcalflow.stamps import StampBatch
 #: version of what the renderer draws for a given description; bump it with any change
 #: to the sims that changes a pixel, a noise draw or a truth value (a resumed streamed
 #: run then refuses its old parts instead of mixing two simulations)
-RENDER_VERSION = 1
+RENDER_VERSION = 2  # 2: BDK drawn by the k-space renderer (mcalflow.sims.kdraw)
 #: ranges whose noiseless images a process keeps: a task renders one range of every
 #: member, so two cover a task and its successor (at 500 objects a range, ~10 MB each
 #: per shear sign and rotation)
