@@ -85,7 +85,7 @@ from mcalflow.batch import build_table, measure_batch, measure_types  # noqa: E4
 from mcalflow.config import MetacalConfig  # noqa: E402
 from mcalflow.metacal import engine_fourier as ef  # noqa: E402
 from mcalflow.metacal import get_metacal, make_kernels, psf_moments  # noqa: E402
-from mcalflow.metacal.fixnoise import noise_fields  # noqa: E402
+from mcalflow.metacal.fixnoise import fixnoise_fields  # noqa: E402
 from mcalflow.metacal.kernels import Kernels  # noqa: E402
 from mcalflow.metacal.missing import replace_masked  # noqa: E402
 from mcalflow.metacal.wcs import galsim_wcs  # noqa: E402
@@ -356,7 +356,7 @@ def steps(batch: StampBatch, cfg: MetacalConfig,
     t, (image, *_rest) = timed(lambda: replace_masked(
         batch.image, batch.weight, batch.bmask, batch.jacobian, batch.row0, batch.col0), repeat=3)
     out["mask fill"] = t
-    t, noise = timed(noise_fields, batch.weight, batch.ids, cfg.seed, batch.noise, repeat=3)
+    t, noise = timed(fixnoise_fields, batch.weight, batch.ids, cfg.seed, batch.noise, repeat=3)
     out["noise field"] = t
     t, _ = timed(lambda: ef.metacal_fourier(image, batch.psf, batch.jacobian, batch.row0,
                                             batch.col0, batch.psf_row0, batch.psf_col0, kern,
@@ -636,7 +636,7 @@ def _engine_only(b: StampBatch, cfg: MetacalConfig) -> float:
     psf_mom = psf_moments(b.psf, b.jacobian, b.psf_row0, b.psf_col0)
     kern = make_kernels(cfg.kernel, b.psf, b.jacobian, b.psf_row0, b.psf_col0, cfg.step,
                         psf_mom=psf_mom)
-    noise = noise_fields(b.weight, b.ids, cfg.seed, b.noise)
+    noise = fixnoise_fields(b.weight, b.ids, cfg.seed, b.noise)
     t, _ = timed(lambda: ef.metacal_fourier(b.image, b.psf, b.jacobian, b.row0, b.col0,
                                             b.psf_row0, b.psf_col0, kern, cfg.types,
                                             cfg.step, noise))

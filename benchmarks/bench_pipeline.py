@@ -25,16 +25,16 @@ import numpy as np
 
 from mcalflow.batch import measure_batch
 from mcalflow.config import MetacalConfig
-from mcalflow.demo import simulate_exponentials
 from mcalflow.io import MEDSFile, MEDSWriter
 from mcalflow.pipeline import RunSpec, run_survey
 from mcalflow.pipeline.cluster import dask_client
 from mcalflow.stamps import StampBatch
+from mcalflow.testing import exponential_batch
 
 
 def make_meds(path: str, n: int, tile: int = 500, seed: int = 1) -> None:
     """A MEDS file of ``n`` objects: ``tile`` noisy exponentials repeated, new ids."""
-    base = simulate_exponentials(tile, (0.02, 0.0), noise=2.0, seed=seed, ring=False)
+    base = exponential_batch(tile, (0.02, 0.0), noise=2.0, seed=seed, ring=False)
     with MEDSWriter(path, n, base.stamp_shape[0], base.psf.shape[1:], has_noise=False,
                     has_bmask=False, has_patch=True, overwrite=True) as writer:
         for start in range(0, n, tile):

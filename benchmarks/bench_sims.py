@@ -1,10 +1,12 @@
 """Render and measure rates of the simulations, side by side, per core (48x48 stamps).
 
 For each case, in one process: renders ``n`` objects with ``render_range`` (parameters,
-GalSim drawing, noise, masks: what ``mcalflow sim`` writes and ``mcalflow validate``
-streams), then measures the same stamps with ``measure_batch`` (metacal + the default
-estimator, kernels warm). Rates are stamps per second on one core; the last column is
-render time / measure time per stamp (1 or less: rendering costs no more than measuring).
+drawing, noise, masks: what ``mcalflow sim`` writes and ``mcalflow validate`` streams;
+BDK with the k-space renderer of :mod:`mcalflow.sims.kdraw`, rows marked [GalSim] with
+GalSim's drawImage, the reference it is tested against), then measures the same stamps
+with ``measure_batch`` (metacal + the default estimator, kernels warm). Rates are stamps
+per second on one core; the last column is render time / measure time per stamp (1 or
+less: rendering costs no more than measuring).
 Design cases render every member of each galaxy (members that differ only in the noise
 sign share the noiseless image); the streamed case reads the members of one range one
 after another from ``SimulatedStamps``, as the tasks of ``mcalflow validate`` do.
@@ -12,8 +14,8 @@ after another from ``SimulatedStamps``, as the tasks of ``mcalflow validate`` do
     python benchmarks/bench_sims.py [--n 400] [--profile] [--breakdown]
 
 ``--profile`` prints the cProfile of BDK-with-knots rendering (top functions by own
-time); ``--breakdown`` times the steps of one BDK object (parameters, noise, each GalSim
-component with its FFT size, masks).
+time); ``--breakdown`` times the steps of one BDK object drawn by GalSim (parameters,
+noise, each GalSim component with its FFT size, masks).
 """
 
 from __future__ import annotations
@@ -92,9 +94,9 @@ def breakdown(n: int) -> None:
     from mcalflow.sims.render import (
         GSPARAMS,
         _psf_profile,
+        draw_noise,
         draw_object,
         member_offset,
-        noise_fields,
         psf_image,
     )
 
@@ -114,7 +116,7 @@ def breakdown(n: int) -> None:
         obj = timed("draw parameters, offset, mask", draw_object, cfg, index)
         psf = timed("PSF profile", _psf_profile, obj)
         timed("PSF image (cached)", psf_image, cfg, obj)
-        noise, _ = timed("noise + fixnoise fields", noise_fields, cfg, index)
+        noise, _ = timed("noise + fixnoise fields", draw_noise, cfg, index)
         parts = timed("build BDK components", build_bdk_components, obj.params)
         image = galsim.ImageD(cfg.box_size, cfg.box_size, scale=cfg.scale)
         g1, g2 = obj.shear
@@ -152,22 +154,26 @@ def main() -> None:
     n = args.n
     config = MetacalConfig()
     design = dict(paired=True, negate_noise=True)
+    galsim = dict(renderer="galsim")
     cases = [
         ("bdk, knots", SimConfig(kind="bdk", n=n + 5, knots=True), n),
+        ("bdk, knots [GalSim]", SimConfig(kind="bdk", n=n + 5, knots=True, **galsim), n),
         ("bdk, no knots", SimConfig(kind="bdk", n=n + 5, knots=False), n),
         ("bdk, knots, 10% stars", SimConfig(kind="bdk", n=n + 5, stars=0.1), n),
         ("bdk, knots, +/-g +/-noise", SimConfig(kind="bdk", n=n // 4 + 5, **design), n // 4),
+        ("bdk, knots, +/-g +/-noise [GalSim]",
+         SimConfig(kind="bdk", n=n // 4 + 5, **design, **galsim), n // 4),
         ("rg", SimConfig(kind="rg", n=n // 4 + 5, shear=None), n // 4),
     ]
     print(f"one core; measure: engine {config.engine}, estimator {config.estimator}, "
           f"kernel {config.kernel}, fixnoise {config.fixnoise}")
-    print(f"{'case':<28} {'render/s':>10} {'measure/s':>10} {'render:measure':>15}")
+    print(f"{'case':<36} {'render/s':>10} {'measure/s':>10} {'render:measure':>15}")
     for label, cfg, count in cases:
         r, batches = render(cfg, count)
         m = measure(batches, config)
-        print(f"{label:<28} {r:10.1f} {m:10.1f} {m / r:15.2f}", flush=True)
+        print(f"{label:<36} {r:10.1f} {m:10.1f} {m / r:15.2f}", flush=True)
     cfg = SimConfig(kind="bdk", n=n // 4 + 5, **design)
-    print(f"{'bdk, streamed +/-g +/-noise':<28} {render_streamed(cfg, n // 4):10.1f}")
+    print(f"{'bdk, streamed +/-g +/-noise':<36} {render_streamed(cfg, n // 4):10.1f}")
     if args.breakdown:
         breakdown(min(n, 200))
     if args.profile:

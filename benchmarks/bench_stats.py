@@ -12,7 +12,7 @@ import time
 import pyarrow as pa
 
 from mcalflow.stats.sums import ShearSums
-from mcalflow.stats.synthetic import synthetic_catalog
+from mcalflow.testing import synthetic_catalog
 
 CUTS = ["flags == 0", "s2n > 10 & T_ratio > 0.5 & flags == 0", "s2n > 20 & flags == 0"]
 NPATCH = 100

@@ -35,10 +35,10 @@ import matplotlib.pyplot as plt
 import numpy as np
 
 from mcalflow import MetacalConfig, StampBatch, measure_batch
-from mcalflow.demo import PIXEL_SCALE, simulate_exponentials
 from mcalflow.flags import flagstr
 from mcalflow.metacal import get_metacal
 from mcalflow.stats import ShearSums
+from mcalflow.testing import PIXEL_SCALE, exponential_batch
 
 N = int(os.environ.get("MCALFLOW_NB_N", "200"))
 N = 4 * max(1, N // 4)  # rings of four orientations
@@ -48,7 +48,7 @@ print(f"{N} galaxies, true shear {SHEAR}")
 # %% [markdown]
 # ## Arrays in
 #
-# `simulate_exponentials` (the simulation behind `mcalflow demo`) draws exponential
+# `mcalflow.testing.exponential_batch` (the galaxies of `mcalflow demo`) draws exponential
 # galaxies of half-light radius 0.4-0.8" under a Moffat PSF (FWHM 0.9", g2 = 0.025) on
 # 48x48 stamps of 0.263"/pixel, in rings of four orientations. Any stack of cutouts
 # works the same way: `StampBatch.from_arrays(image, weight, psf)` with `image` and
@@ -57,7 +57,7 @@ print(f"{N} galaxies, true shear {SHEAR}")
 
 # %%
 noise = 0.02
-sim = simulate_exponentials(N, SHEAR, noise=noise, seed=1)
+sim = exponential_batch(N, SHEAR, noise=noise, seed=1)
 batch = StampBatch.from_arrays(sim.image, sim.weight, sim.psf, row0=sim.row0, col0=sim.col0,
                                ids=sim.ids)
 print(f"{len(batch)} stamps of {batch.stamp_shape}, PSF stamps {batch.psf.shape[1:]}")

@@ -42,9 +42,9 @@ import matplotlib.pyplot as plt
 import numpy as np
 
 from mcalflow import MetacalConfig, measure_batch
-from mcalflow.demo import simulate_exponentials
 from mcalflow.sims.toy import ToyConfig, toy_catalog
 from mcalflow.stats import ShearSums, fit_nonlinear, paired_mc
+from mcalflow.testing import exponential_batch
 
 N = int(os.environ.get("MCALFLOW_NB_N", "200000"))
 N_IMAGES = 4 * max(2, N // 4000)  # galaxies per shear in the image simulations
@@ -101,7 +101,7 @@ def image_sums(g: float, n: int) -> ShearSums:
     """Paired sums of a noiseless ring simulation at shear (g, 0)."""
     total = 0
     for sign, half in ((1, "plus"), (-1, "minus")):
-        batch = simulate_exponentials(n, (sign * g, 0.0), noise=0.0, seed=5)
+        batch = exponential_batch(n, (sign * g, 0.0), noise=0.0, seed=5)
         table = measure_batch(batch, noiseless)
         total = total + ShearSums.from_table(table, cuts=["flags == 0"],
                                              patch=np.arange(n) // 4, step=noiseless.step,

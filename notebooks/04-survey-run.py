@@ -31,11 +31,11 @@ import numpy as np
 from distributed import Client
 
 from mcalflow import StampBatch
-from mcalflow.demo import simulate_exponentials
 from mcalflow.io import read_catalog, write_meds
 from mcalflow.pipeline import RunSpec, run_survey, summarize_catalog
 from mcalflow.pipeline.cluster import dask_client
 from mcalflow.stats import ShearSums
+from mcalflow.testing import exponential_batch
 
 N = int(os.environ.get("MCALFLOW_NB_N", "400"))
 N = 4 * max(2, N // 4)
@@ -86,7 +86,7 @@ with Client(address) as other:  # a second client of the same scheduler
 
 def survey(path: Path, ra0: float, noise: float, seed: int) -> Path:
     """Write one survey of N galaxies in a 2 x 2 degree field centred on (ra0, 0)."""
-    sim = simulate_exponentials(N, SHEAR, noise=noise, seed=seed)
+    sim = exponential_batch(N, SHEAR, noise=noise, seed=seed)
     rng = np.random.default_rng(seed)
     # the four rotations of a galaxy share its position, so a sky patch keeps whole rings
     ra = np.repeat(ra0 + rng.uniform(-1, 1, N // 4), 4)

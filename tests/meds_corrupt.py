@@ -5,13 +5,13 @@ from __future__ import annotations
 import fitsio
 import numpy as np
 
-from mcalflow.demo import simulate_exponentials
 from mcalflow.stamps import StampBatch
+from mcalflow.testing import exponential_batch
 
 
 def small_batch(n: int = 10, stamp: int = 24, psf: int = 15, seed: int = 4) -> StampBatch:
-    """Noisy exponentials (``simulate_exponentials``) cropped to small stamps for speed."""
-    full = simulate_exponentials(n, (0.02, 0.0), noise=5.0, seed=seed, ring=False)
+    """Noisy exponentials (``exponential_batch``) cropped to small stamps for speed."""
+    full = exponential_batch(n, (0.02, 0.0), noise=5.0, seed=seed, ring=False)
     big, pbig = full.stamp_shape[0], full.psf.shape[1]
     o, p = (big - stamp) // 2, (pbig - psf) // 2
     return StampBatch.from_arrays(
@@ -20,18 +20,6 @@ def small_batch(n: int = 10, stamp: int = 24, psf: int = 15, seed: int = 4) -> S
         col0=full.col0 - o, psf_row0=full.psf_row0 - p, psf_col0=full.psf_col0 - p,
         ids=full.ids,
     )
-
-
-def assert_rows_bitwise_equal(got, want, rows) -> None:
-    """Rows ``rows`` of two catalog tables have identical bits in every column."""
-    a = {name: got.column(name).to_numpy(zero_copy_only=False) for name in got.column_names}
-    b = {name: want.column(name).to_numpy(zero_copy_only=False) for name in want.column_names}
-    assert a.keys() == b.keys()
-    for name in a:
-        x, y = a[name][rows], b[name][rows]
-        if x.dtype.kind == "f":
-            x, y = x.view(np.int64), y.view(np.int64)
-        np.testing.assert_array_equal(x, y, err_msg=name)
 
 
 def set_column(path, name: str, value, index=None, slot: int = 0) -> None:

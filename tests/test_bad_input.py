@@ -4,11 +4,11 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from simple_sims import ring_batch
 
 from mcalflow import MetacalConfig, StampBatch, StampError, measure_batch
 from mcalflow import flags as F
 from mcalflow.config import TYPES
+from mcalflow.testing import ring_batch
 
 
 def _bad_batch():

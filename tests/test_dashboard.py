@@ -24,7 +24,6 @@ from mcalflow.cli import main
 from mcalflow.config import MetacalConfig
 from mcalflow.dashboard.derived import patch_values, sn_points, sn_series
 from mcalflow.dashboard.tables import cut_rows, cuts_table
-from mcalflow.demo import simulate_exponentials
 from mcalflow.io import write_meds
 from mcalflow.pipeline import RunSpec, run_survey, summarize_catalog, summarize_sums
 from mcalflow.pipeline.live import (
@@ -41,7 +40,7 @@ from mcalflow.stats.cuts import CutError
 from mcalflow.stats.estimate import jackknife_cov
 from mcalflow.stats.report import RunReport
 from mcalflow.stats.sums import ShearSums
-from mcalflow.stats.synthetic import synthetic_catalog
+from mcalflow.testing import paired_synthetic_sums, synthetic_catalog
 
 N = 64
 CUTS = ("flags == 0", "s2n > 10 & flags == 0")
@@ -101,12 +100,7 @@ SN_CUTS = ["s2n > 10", "s2n > 15", "all"]
 
 def _paired_sums(n=20_000, npatch=12) -> ShearSums:
     """Synthetic paired sums (no images): the same galaxies sheared by +g and -g."""
-    halves = []
-    for half, g in (("plus", (0.02, 0.0)), ("minus", (-0.02, 0.0))):
-        cat = synthetic_catalog(n, g=g, seed=5, npatch=npatch, nring=2)
-        halves.append(ShearSums.from_table(cat, SN_CUTS, patch="patch", half=half,
-                                           npatch=npatch))
-    return halves[0] + halves[1]
+    return paired_synthetic_sums(SN_CUTS, (0.02, 0.0), n=n, seed=5, npatch=npatch, nring=2)
 
 
 def test_tree_reduce_groups_as_the_dask_bag_reduction():
@@ -171,8 +165,10 @@ def test_saved_cuts_are_checked(tmp_path):
 
 
 # ------------------------------------------------------------------------ in a browser
-def _batch(n: int, ra_dec: bool = True, repeat: int = 1) -> StampBatch:
-    good = simulate_exponentials(n, (0.02, 0.0), noise=5.0, seed=4, ring=False)
+def _batch(good: StampBatch, ra_dec: bool = True, repeat: int = 1) -> StampBatch:
+    """``good`` (the conftest's noisy exponentials) with one NaN stamp, sky positions and
+    ``repeat`` copies."""
+    n = len(good)
     image = good.image.copy()
     image[3] = np.nan  # one flagged object
     rng = np.random.default_rng(7)
@@ -185,11 +181,11 @@ def _batch(n: int, ra_dec: bool = True, repeat: int = 1) -> StampBatch:
 
 
 @pytest.fixture(scope="module")
-def finished_run(tmp_path_factory) -> str:
+def finished_run(tmp_path_factory, noisy_exponentials) -> str:
     """A finished small run (in-process, synchronous scheduler: a few seconds)."""
     root = tmp_path_factory.mktemp("dash")
     meds = str(root / "survey.fits")
-    write_meds(meds, _batch(N))
+    write_meds(meds, _batch(noisy_exponentials(N)))
     spec = RunSpec(inputs=[meds], out=str(root / "run"), config=MetacalConfig(seed=3),
                    cuts=CUTS, npatch=8, batch_size=8)
     with dask.config.set(scheduler="synchronous"):
@@ -341,10 +337,10 @@ def test_summarize_includes_saved_cuts(finished_run, capsys):
     assert NEW_CUT in text.split("saved cuts")[1]
 
 
-def test_dashboard_watches_a_live_run(browser, tmp_path):
+def test_dashboard_watches_a_live_run(browser, tmp_path, noisy_exponentials):
     """`mcalflow run --dashboard`: the page's progress advances while parts land."""
     meds = str(tmp_path / "big.fits")
-    write_meds(meds, _batch(N, repeat=6))  # 384 objects, 48 parts
+    write_meds(meds, _batch(noisy_exponentials(N), repeat=6))  # 384 objects, 48 parts
     out = tmp_path / "live"
     # the GalSim engine (~30 ms per object) keeps the run on the page for ~10 s whatever
     # the kernel caches hold: with warm caches the Fourier engine measured all 384 objects

@@ -24,7 +24,6 @@ from __future__ import annotations
 import galsim
 import numpy as np
 import pytest
-from simple_sims import DIAGONAL, PSF, rotated_jacobian
 
 from mcalflow.batch import measure_types
 from mcalflow.config import KERNELS, MetacalConfig
@@ -32,20 +31,21 @@ from mcalflow.metacal import get_metacal
 from mcalflow.metacal.engine_fourier import metacal_fourier
 from mcalflow.metacal.wcs import galsim_wcs
 from mcalflow.stamps import StampBatch
+from mcalflow.testing import PIXEL_JACOBIAN, PSF, draw_stamp, rotated_jacobian
 
 SIGMA = 0.1
 NOBJ = 8
 GEOMETRIES = {
-    "diagonal48": (DIAGONAL, 48),
+    "diagonal48": (PIXEL_JACOBIAN, 48),
     "rotated-wcs48": (rotated_jacobian(), 48),
-    "diagonal51": (DIAGONAL, 51),
+    "diagonal51": (PIXEL_JACOBIAN, 51),
 }
 IMAGE_TOL = {"fitgauss": 5e-4, "gauss": 5e-4, "symmetrize": 5e-2}
 ROTATED_TOL = 3e-3
 _CACHE: dict = {}
 
 
-def noisy_batch(jacobian=DIAGONAL, stamp=48, n=NOBJ, seed=11) -> StampBatch:
+def noisy_batch(jacobian=PIXEL_JACOBIAN, stamp=48, n=NOBJ, seed=11) -> StampBatch:
     """Noisy exponentials (S/N ~ 20-50) at random sub-pixel offsets, with a noise field."""
     wcs = galsim_wcs(jacobian)
     psf_img = PSF.drawImage(nx=25, ny=25, wcs=wcs).array
@@ -55,12 +55,11 @@ def noisy_batch(jacobian=DIAGONAL, stamp=48, n=NOBJ, seed=11) -> StampBatch:
         gal = galsim.Exponential(half_light_radius=rng.uniform(0.3, 0.7),
                                  flux=rng.uniform(25, 60))
         gal = gal.shear(g1=rng.uniform(-0.2, 0.2), g2=rng.uniform(-0.2, 0.2))
-        dx, dy = rng.uniform(-0.5, 0.5, size=2)
-        img = galsim.Convolve(gal, PSF).drawImage(nx=stamp, ny=stamp, wcs=wcs,
-                                                  offset=(dx, dy)).array
+        img, r0, c0 = draw_stamp(galsim.Convolve(gal, PSF), stamp,
+                                 rng.uniform(-0.5, 0.5, size=2), wcs=wcs)
         images.append(img + rng.normal(0, SIGMA, img.shape))
-        row0.append((stamp - 1) / 2 + dy)
-        col0.append((stamp - 1) / 2 + dx)
+        row0.append(r0)
+        col0.append(c0)
     images = np.array(images)
     noise = rng.normal(0, SIGMA, images.shape)
     return StampBatch.from_arrays(images, np.full(images.shape, SIGMA**-2), psf_img,

@@ -4,10 +4,10 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from simple_sims import noise_batch
 
 from mcalflow.config import MetacalConfig
 from mcalflow.metacal import get_metacal
+from mcalflow.testing import noise_batch
 
 SIGMA = 0.3
 

@@ -28,9 +28,9 @@ from mcalflow.io import (
 )
 from mcalflow.schema import catalog_schema
 from mcalflow.stamps import StampBatch
+from mcalflow.testing import assert_batches_equal
 
 N, BOX, PSF_SHAPE = 23, 16, (9, 11)
-FIELDS = list(StampBatch.__dataclass_fields__)
 
 
 def make_batch(n=N, box=BOX, psf_shape=PSF_SHAPE, seed=1, noise=True, bmask=True, patch=True):
@@ -52,17 +52,6 @@ def make_batch(n=N, box=BOX, psf_shape=PSF_SHAPE, seed=1, noise=True, bmask=True
         dec=rng.uniform(-60, 0, n),
         patch=rng.integers(0, 7, n) if patch else None,
     )
-
-
-def assert_batches_equal(got: StampBatch, want: StampBatch):
-    for name in FIELDS:
-        a, b = getattr(got, name), getattr(want, name)
-        if b is None:
-            assert a is None, name
-        else:
-            assert a is not None, name
-            assert a.dtype == b.dtype, name
-            np.testing.assert_array_equal(a, b, err_msg=name, strict=True)
 
 
 @pytest.fixture(scope="module")

@@ -177,12 +177,8 @@ def test_missing_file_is_one_line(tmp_path):
         load_cluster_config(str(tmp_path / "missing.yaml"))
 
 
-def test_bad_file_through_the_cli_is_one_error_line(tmp_path, capsys):
-    from mcalflow.demo import simulate_exponentials
-    from mcalflow.io import write_meds
-
-    meds = str(tmp_path / "survey.fits")
-    write_meds(meds, simulate_exponentials(4, (0.02, 0.0), noise=5.0, seed=4, ring=False))
+def test_bad_file_through_the_cli_is_one_error_line(tmp_path, capsys, noisy_meds):
+    meds = noisy_meds(4)
     path = _write(tmp_path, GOOD + "coress: 4\n")
     rc = main(["run", meds, "--out", str(tmp_path / "run"), "--no-progress",
                "--cluster", path])
@@ -247,11 +243,8 @@ def _alive(pgid: int) -> bool:
     return True
 
 
-def test_run_on_a_stand_in_slurm(tmp_path):
+def test_run_on_a_stand_in_slurm(tmp_path, noisy_meds):
     """The whole path: YAML, temporary TLS, scale, measure, cancel the jobs."""
-    from mcalflow.demo import simulate_exponentials
-    from mcalflow.io import write_meds
-
     bin_dir, jobs = tmp_path / "bin", tmp_path / "jobs"
     bin_dir.mkdir()
     jobs.mkdir()
@@ -260,8 +253,7 @@ def test_run_on_a_stand_in_slurm(tmp_path):
         (bin_dir / name).chmod(0o755)
     env = {**os.environ, "PATH": f"{bin_dir}{os.pathsep}{os.environ['PATH']}",
            "MCALFLOW_FAKE_JOBS": str(jobs)}
-    meds = str(tmp_path / "survey.fits")
-    write_meds(meds, simulate_exponentials(8, (0.02, 0.0), noise=5.0, seed=4, ring=False))
+    meds = noisy_meds(8)
     path = _write(tmp_path, """\
         kind: slurm
         jobs: 1

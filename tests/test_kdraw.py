@@ -19,21 +19,11 @@ from mcalflow.sims import render as R
 from mcalflow.sims.config import SimConfig
 from mcalflow.sims.galaxies import N_KNOTS
 
-pytestmark = pytest.mark.usefixtures("shared_data")
+pytestmark = pytest.mark.needs_shared_data
 
 TIGHT = galsim.GSParams(maximum_fft_size=32768, folding_threshold=1e-5,
                         maxk_threshold=1e-7, kvalue_accuracy=1e-9)
 
-
-@pytest.fixture
-def shared_data():
-    from mcalflow.errors import SharedDataMissing
-    from mcalflow.sims.cosmos import SizeFluxKDE
-
-    try:
-        SizeFluxKDE.cosmos()
-    except SharedDataMissing as err:
-        pytest.skip(str(err))
 
 
 def _objects(cfg: SimConfig, n: int) -> list:

@@ -23,7 +23,6 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from meds_corrupt import (
-    assert_rows_bitwise_equal,
     set_card,
     set_column,
     small_batch,
@@ -32,6 +31,7 @@ from meds_corrupt import (
 
 from mcalflow import MetacalConfig, measure_batch
 from mcalflow.io import InputError, open_input, write_meds
+from mcalflow.testing import assert_tables_equal
 
 N, STAMP, PSF = 10, 16, 11
 CONFIG = MetacalConfig()
@@ -183,6 +183,6 @@ def test_fuzzed_meds_is_refused_or_read_in_full(base):
             assert table.num_rows == N, what
             if strict:
                 flags = table.column("flags").to_numpy()
-                assert_rows_bitwise_equal(table, clean, np.flatnonzero(flags == 0))
+                assert_tables_equal(table, clean, rows=np.flatnonzero(flags == 0))
 
     run()

@@ -14,13 +14,13 @@ import galsim
 import galsim.des
 import numpy as np
 import pytest
-from simple_sims import PSF, ring_batch, shear_and_response
 
 from mcalflow import MetacalConfig, measure_batch
 from mcalflow import flags as F
 from mcalflow.config import TYPES
 from mcalflow.io import MEDSError, MEDSFile, open_input
 from mcalflow.metacal.wcs import galsim_wcs
+from mcalflow.testing import PSF, brute_force_shear, ring_batch
 
 G = 0.02
 STAMP = 48
@@ -101,10 +101,8 @@ def _bias(files, jac=None):
             got = got.with_arrays(jacobian=jac(got.jacobian))
         table = measure_batch(got, CONFIG)
         assert table.num_rows == len(got)
-        results = {t: {q: table.column(f"{q}_{t}").to_numpy() for q in ("e1", "e2", "flags")}
-                   for t in TYPES}
-        assert all(np.all(r["flags"] == 0) for r in results.values())
-        _, g = shear_and_response(results, CONFIG.step)
+        assert all(np.all(table.column(f"flags_{t}").to_numpy() == 0) for t in TYPES)
+        g = brute_force_shear(table, step=CONFIG.step).g
         ms.append(g[comp] / G - 1)
         cs.append(g[1 - comp])
     return np.array(ms), np.array(cs)

@@ -17,7 +17,6 @@ import galsim.des
 import numpy as np
 import pytest
 from meds_corrupt import (
-    assert_rows_bitwise_equal,
     drop_fields,
     rewrite,
     set_card,
@@ -30,6 +29,7 @@ from mcalflow import flags as F
 from mcalflow.io import InputError, MEDSError, MEDSFile, open_input, write_meds
 from mcalflow.io import meds_layout as L
 from mcalflow.stamps import pixel_jacobian
+from mcalflow.testing import assert_tables_equal
 
 N, K, STAMP, PSF = 8, 3, 24, 15
 CONFIG = MetacalConfig()  # fixnoise on: noise seeded by id, so rows must still match
@@ -212,7 +212,7 @@ def test_one_bad_object_is_one_flagged_row(copy, clean, case):
     for i in flagged:
         assert flags[i] & F.BAD_GEOMETRY
         assert np.isnan(table.column("e1_noshear").to_numpy()[i])
-    assert_rows_bitwise_equal(table, want_table, [i for i in range(N) if i not in flagged])
+    assert_tables_equal(table, want_table, rows=[i for i in range(N) if i not in flagged])
 
 
 def test_last_box_running_off_the_end_is_one_flagged_row(copy, clean):

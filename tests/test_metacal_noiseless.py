@@ -8,20 +8,26 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from simple_sims import DIAGONAL, ring_batch, rotated_jacobian, shear_and_response
 
 from mcalflow.batch import measure_types
 from mcalflow.config import ESTIMATORS, KERNELS, MetacalConfig
 from mcalflow.metacal import get_metacal
+from mcalflow.testing import PIXEL_JACOBIAN, brute_force_shear, ring_batch, rotated_jacobian
 
 G = 0.02
 ENGINES = ("galsim", "fourier")
 GEOMETRIES = {
-    "diagonal48": (DIAGONAL, 48),
+    "diagonal48": (PIXEL_JACOBIAN, 48),
     "rotated-wcs48": (rotated_jacobian(), 48),
-    "diagonal51": (DIAGONAL, 51),
+    "diagonal51": (PIXEL_JACOBIAN, 51),
 }
 _CACHE: dict = {}
+
+
+def _shear(results: dict, step: float):
+    """:func:`brute_force_shear` of ``measure_types`` results (no selection)."""
+    columns = {f"{q}_{t}": res[q] for t, res in results.items() for q in ("e1", "e2")}
+    return brute_force_shear(columns, step=step)
 
 
 def _measure(engine, kernel, geometry, shear):
@@ -43,7 +49,7 @@ def _bias(engine, kernel, estimator, geometry):
         results = measure_types(batch, mcal, cfg)
         for res in results.values():
             assert np.all(res["flags"] == 0)
-        _, g = shear_and_response(results, cfg.step)
+        g = _shear(results, cfg.step).g
         ms.append(g[comp] / G - 1)
         cs.append(g[1 - comp])
     return np.array(ms), np.array(cs)
@@ -64,6 +70,6 @@ def test_uncalibrated_am_is_far_off():
     batch, mcal = _measure("galsim", "fitgauss", "diagonal48", (G, 0.0))
     cfg = MetacalConfig(fixnoise=False)
     results = measure_types(batch, mcal, cfg)
-    R, g = shear_and_response(results, cfg.step)
+    R = _shear(results, cfg.step).R
     assert 0.1 < R[0, 0] < 2.5
     assert abs(np.mean(results["noshear"]["e1"]) / G - 1) > 0.2

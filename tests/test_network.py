@@ -22,8 +22,7 @@ from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 from distributed import LocalCluster, Security
 
 from mcalflow.cli import build_parser, main
-from mcalflow.demo import simulate_exponentials
-from mcalflow.io import read_catalog, write_meds
+from mcalflow.io import read_catalog
 from mcalflow.pipeline.cluster import (
     CONNECT_TIMEOUT,
     ClusterConfigError,
@@ -124,11 +123,8 @@ def tls_scheduler(pki) -> str:
 
 
 @pytest.fixture(scope="module")
-def meds_path(tmp_path_factory) -> str:
-    batch = simulate_exponentials(N, (0.02, 0.0), noise=5.0, seed=4, ring=False)
-    path = str(tmp_path_factory.mktemp("meds") / "survey.fits")
-    write_meds(path, batch)
-    return path
+def meds_path(noisy_meds) -> str:
+    return noisy_meds(N)
 
 
 def _client_security(pki, cert="client") -> Security:
@@ -200,14 +196,14 @@ def test_tls_round_trip(tls_scheduler, pki):
         assert c.submit(operator.add, 2, 3).result(timeout=30) == 5
 
 
-def test_tls_run_through_the_cli(tls_scheduler, pki, meds_path, tmp_path):
+def test_tls_run_through_the_cli(tls_scheduler, pki, meds_path, tmp_path, noisy_exponentials):
     out = tmp_path / "run"
     rc = main(_run_argv(meds_path, out, "--scheduler", tls_scheduler,
                         "--tls-ca-file", pki["cluster-ca"], "--tls-cert", pki["client-cert"],
                         "--tls-key", pki["client-key"]))
     assert rc == 0
     ids = read_catalog(str(out / "catalog")).column("id").to_numpy()
-    expected = simulate_exponentials(N, (0.02, 0.0), noise=5.0, seed=4, ring=False).ids
+    expected = noisy_exponentials(N).ids
     np.testing.assert_array_equal(np.sort(ids), np.sort(expected))
 
 

@@ -15,7 +15,6 @@ import pytest
 
 from mcalflow import flags as F
 from mcalflow.config import MetacalConfig
-from mcalflow.demo import simulate_exponentials
 from mcalflow.io import MEDSError, list_parts, read_catalog, write_meds
 from mcalflow.pipeline import RunSpec, run_survey, summarize_catalog
 from mcalflow.pipeline.cluster import dask_client
@@ -23,6 +22,12 @@ from mcalflow.pipeline.graph import SumsSpec, plan_parts, run_part
 from mcalflow.stamps import StampBatch
 from mcalflow.stats.cuts import CutError
 from mcalflow.stats.sums import ShearSums
+from mcalflow.testing import (
+    assert_sums_allclose,
+    assert_sums_equal,
+    assert_tables_equal,
+    exponential_batch,
+)
 
 N = 48
 CUTS = ("flags == 0", "s2n > 10 & flags == 0")
@@ -31,9 +36,9 @@ MEASURE_COLUMNS = [f"{q}_{t}" for q in ("flags", "e1", "e2", "T", "s2n", "flux")
 
 
 @pytest.fixture(scope="module")
-def meds_path(tmp_path_factory) -> str:
+def meds_path(tmp_path_factory, noisy_exponentials) -> str:
     """A MEDS file of noisy exponentials with two bad objects (NaN stamp, zero weight)."""
-    good = simulate_exponentials(N, (0.02, 0.0), noise=5.0, seed=4, ring=False)
+    good = noisy_exponentials(N)
     image, weight = good.image.copy(), good.weight.copy()
     image[5] = np.nan
     weight[9] = 0.0
@@ -58,24 +63,6 @@ def _run(meds_path, out, batch_size=16, client=None, **kw) -> tuple[dict, ShearS
 
 def _catalog(out):
     return read_catalog(os.path.join(out, "catalog")).sort_by("id")
-
-
-def _assert_bitwise(a, b, columns=None, label=""):
-    """Column by column, bit for bit (NaN == NaN, unlike pyarrow's Table.equals)."""
-    columns = columns or a.column_names
-    assert a.num_rows == b.num_rows
-    for name in columns:
-        x, y = a.column(name).to_numpy(), b.column(name).to_numpy()
-        assert np.array_equal(x.view(np.int64), y.view(np.int64)), (label, name)
-
-
-def _assert_sums_equal(a: ShearSums, b: ShearSums, rtol=0.0):
-    for name, var in a.dataset.data_vars.items():
-        if rtol == 0.0 or name in ("nobj",):
-            np.testing.assert_array_equal(var.values, b.dataset[name].values, err_msg=name)
-        else:
-            np.testing.assert_allclose(var.values, b.dataset[name].values, rtol=rtol,
-                                       atol=1e-12, err_msg=name)
 
 
 def test_rows_in_equal_rows_out_with_bad_objects(meds_path, tmp_path):
@@ -103,12 +90,12 @@ def test_batch_size_and_workers_do_not_change_results(meds_path, tmp_path):
         _, s16_w2 = _run(meds_path, tmp_path / "w2", batch_size=16, client=client)
     ref = _catalog(tmp_path / "b16")
     for other in ("b48", "w1", "w2"):
-        _assert_bitwise(_catalog(tmp_path / other), ref, MEASURE_COLUMNS, other)
+        assert_tables_equal(_catalog(tmp_path / other), ref, MEASURE_COLUMNS)
     # the same partitioning reduces in the same order: sums bitwise identical
-    _assert_sums_equal(s16, s16_w1)
-    _assert_sums_equal(s16, s16_w2)
+    assert_sums_equal(s16, s16_w1)
+    assert_sums_equal(s16, s16_w2)
     # another partitioning adds the same numbers in another order: equal to rounding
-    _assert_sums_equal(s16, s48, rtol=1e-12)
+    assert_sums_allclose(s16, s48, rtol=1e-12)
 
 
 def test_resume_equals_uninterrupted(meds_path, tmp_path):
@@ -124,8 +111,8 @@ def test_resume_equals_uninterrupted(meds_path, tmp_path):
     summary, resumed = _run(meds_path, out)
     assert summary["resumed_parts"] == 1
     assert os.path.getmtime(parts[0].path) == stamp  # skipped, not re-measured
-    _assert_sums_equal(full, resumed)
-    _assert_bitwise(_catalog(out), _catalog(tmp_path / "full"))
+    assert_sums_equal(full, resumed)
+    assert_tables_equal(_catalog(out), _catalog(tmp_path / "full"))
 
 
 def test_resume_refuses_a_different_configuration(meds_path, tmp_path):
@@ -139,7 +126,7 @@ def test_resume_refuses_a_different_configuration(meds_path, tmp_path):
 def test_summarize_new_cut_without_remeasuring(meds_path, tmp_path):
     _, sums = _run(meds_path, tmp_path / "run")
     again, _ = summarize_catalog(str(tmp_path / "run"), CUTS)
-    _assert_sums_equal(sums, again, rtol=1e-12)
+    assert_sums_allclose(sums, again, rtol=1e-12)
     s2n = _catalog(tmp_path / "run").column("s2n_noshear").to_numpy()
     median = float(np.nanmedian(s2n))
     new, _ = summarize_catalog(str(tmp_path / "run"), [f"s2n > {median} & flags == 0"])
@@ -219,13 +206,13 @@ def test_cli_against_a_real_scheduler_matches_local(meds_path, tmp_path):
             p.wait(timeout=30)
     _, local = _run(meds_path, tmp_path / "local")
     remote = ShearSums.open(tmp_path / "remote" / "sums.nc")
-    _assert_sums_equal(local, remote)
+    assert_sums_equal(local, remote)
     assert pq.read_metadata(list_parts(tmp_path / "remote" / "catalog")[0]).num_rows == 16
 
 
 def test_sky_patches_for_inputs_without_groups(tmp_path):
     """No patch column: patches come from (ra, dec), the same for any partitioning."""
-    good = simulate_exponentials(24, (0.0, 0.0), noise=5.0, seed=8, ring=False)
+    good = exponential_batch(24, (0.0, 0.0), noise=5.0, seed=8, ring=False)
     rng = np.random.default_rng(0)
     batch = StampBatch.from_arrays(good.image, good.weight, good.psf, jacobian=good.jacobian,
                                    row0=good.row0, col0=good.col0, ids=good.ids,
@@ -239,12 +226,9 @@ def test_sky_patches_for_inputs_without_groups(tmp_path):
     assert pa_.min() >= 0 and pa_.max() < 6 and len(np.unique(pa_)) >= 4
 
 
+@pytest.mark.needs_shared_data
 def test_paired_simulation_through_the_cli(tmp_path, capsys):
     """`mcalflow run SIMDIR --paired` pairs the sims' members by sim.json and prints m, c."""
-    from mcalflow.sims.paths import shared_data_dir
-
-    if not (shared_data_dir() / "cosmos_fits").exists():
-        pytest.skip(f"shared simulation data not found at {shared_data_dir()}")
     from mcalflow.cli import main
     from mcalflow.sims.config import SimConfig
     from mcalflow.sims.runner import run_sim
@@ -282,8 +266,8 @@ def test_zarr_store_input_matches_meds(meds_path, tmp_path):
     write_zarr(str(tmp_path / "survey.zarr"), src.read_batch(0, len(src)))
     _, zsums = _run(str(tmp_path / "survey.zarr"), tmp_path / "z")
     _, msums = _run(meds_path, tmp_path / "m")
-    _assert_bitwise(_catalog(tmp_path / "z"), _catalog(tmp_path / "m"))
-    _assert_sums_equal(zsums, msums)
+    assert_tables_equal(_catalog(tmp_path / "z"), _catalog(tmp_path / "m"))
+    assert_sums_equal(zsums, msums)
 
 
 def test_run_yaml_errors_are_clear(tmp_path):

@@ -17,13 +17,13 @@ import pytest
 
 from mcalflow.cli import main
 from mcalflow.config import MetacalConfig
-from mcalflow.demo import simulate_exponentials
 from mcalflow.io import list_parts, read_catalog, write_meds
 from mcalflow.pipeline import RunSpec, run_survey, summarize_catalog
 from mcalflow.pipeline.lock import RunLockedError, run_lock
 from mcalflow.sims.design import SimDescription, design_members
 from mcalflow.stamps import StampBatch
 from mcalflow.stats.cuts import CutError, check_cuts
+from mcalflow.testing import assert_tables_equal, exponential_batch
 
 N = 24
 BATCH = 8
@@ -31,7 +31,7 @@ CUTS = ("flags == 0",)
 
 
 def _write(path, n=N, seed=4, shear=(0.02, 0.0), radec=True, patch=True) -> str:
-    b = simulate_exponentials(n, shear, noise=5.0, seed=seed, ring=False)
+    b = exponential_batch(n, shear, noise=5.0, seed=seed, ring=False)
     kw = {}
     if radec:
         rng = np.random.default_rng(seed)
@@ -55,10 +55,6 @@ def _run(inputs, out, **kw) -> dict:
         return run_survey(_spec(inputs, out, **kw), progress=False).summary
 
 
-def _bits(table):
-    return {n: table.column(n).to_numpy().view(np.int64).tobytes() for n in table.column_names}
-
-
 def _catalog(out):
     return read_catalog(os.path.join(out, "catalog")).sort_by("id")
 
@@ -77,7 +73,7 @@ def test_resume_refuses_a_replaced_input(tmp_path):
     # starting afresh measures the new file only
     _run([gal], out, overwrite=True)
     _run([gal], tmp_path / "fresh")
-    assert _bits(_catalog(out)) == _bits(_catalog(tmp_path / "fresh"))
+    assert_tables_equal(_catalog(out), _catalog(tmp_path / "fresh"))
 
 
 def test_smaller_replacement_is_refused(tmp_path):
@@ -99,7 +95,7 @@ def test_parts_of_another_input_version_are_remeasured_without_run_json(tmp_path
     summary = _run([gal], out)
     assert summary["resumed_parts"] == 0
     _run([gal], tmp_path / "fresh")
-    assert _bits(_catalog(out)) == _bits(_catalog(tmp_path / "fresh"))
+    assert_tables_equal(_catalog(out), _catalog(tmp_path / "fresh"))
 
 
 # -------------------------------------------------------------- 3. corrupt parts
@@ -120,7 +116,7 @@ def test_corrupt_or_empty_parts_are_remeasured(tmp_path, damage):
         summarize_catalog(str(out), ["all"])
     summary = _run([gal], out)
     assert summary["resumed_parts"] == len(list_parts(out / "catalog")) - 1
-    assert _bits(_catalog(out)) == _bits(_catalog(ref))
+    assert_tables_equal(_catalog(out), _catalog(ref))
 
 
 def test_part_with_wrong_row_count_is_remeasured(tmp_path):
@@ -133,7 +129,7 @@ def test_part_with_wrong_row_count_is_remeasured(tmp_path):
     summary = _run([gal], out)
     assert summary["resumed_parts"] == len(list_parts(out / "catalog")) - 2
     _run([gal], tmp_path / "fresh")
-    assert _bits(_catalog(out)) == _bits(_catalog(tmp_path / "fresh"))
+    assert_tables_equal(_catalog(out), _catalog(tmp_path / "fresh"))
 
 
 # ------------------------------------------------------------------- 5. cuts
@@ -250,10 +246,11 @@ def test_second_run_on_the_same_directory_is_refused(tmp_path, capsys):
 
 # -------------------------------------------------------------- 12. small inputs
 @pytest.mark.parametrize("radec", [True, False])
-def test_fewer_objects_than_patches_and_degenerate_positions(tmp_path, radec):
+def test_fewer_objects_than_patches_and_degenerate_positions(tmp_path, radec,
+                                                            noisy_exponentials):
     """GalSim's writer leaves ra = dec = 0; 10 objects for the default 100 patches."""
     gal = tmp_path / "small.fits"
-    b = simulate_exponentials(10, (0.02, 0.0), noise=5.0, seed=4, ring=False)
+    b = noisy_exponentials(10)
     kw = dict(ra=np.zeros(10), dec=np.zeros(10)) if not radec else \
         dict(ra=np.linspace(10, 11, 10), dec=np.linspace(0, 1, 10))
     write_meds(str(gal), StampBatch.from_arrays(b.image, b.weight, b.psf, **kw))

@@ -13,21 +13,21 @@ import pytest
 import mcalflow.io.catalog
 from mcalflow.cli import main
 from mcalflow.config import MetacalConfig
-from mcalflow.demo import simulate_exponentials
 from mcalflow.io import list_parts, read_catalog, write_meds
 from mcalflow.pipeline import RunSpec, plan_run, run_survey, summarize_catalog
 from mcalflow.pipeline.cluster import dask_client
 from mcalflow.pipeline.graph import InputPlan, Layout, SumsSpec, plan_tasks, task_parts
 from mcalflow.stamps import StampBatch
 from mcalflow.stats.sums import ShearSums
+from mcalflow.testing import assert_tables_equal
 
 N = 40
 CUTS = ("flags == 0", "s2n > 10 & flags == 0")
 
 
 @pytest.fixture(scope="module")
-def meds_path(tmp_path_factory) -> str:
-    good = simulate_exponentials(N, (0.02, 0.0), noise=5.0, seed=4, ring=False)
+def meds_path(tmp_path_factory, noisy_exponentials) -> str:
+    good = noisy_exponentials(N)
     image = good.image.copy()
     image[3] = np.nan  # one flagged object, so flag counts are not all zero
     batch = StampBatch.from_arrays(image, good.weight, good.psf, ids=good.ids,
@@ -47,9 +47,8 @@ def _sync(spec, **kw):
         return run_survey(spec, progress=False, **kw)
 
 
-def _bits(out):
-    t = read_catalog(os.path.join(out, "catalog")).sort_by("id")
-    return {n: t.column(n).to_numpy().view(np.int64).tobytes() for n in t.column_names}
+def _catalog(out):
+    return read_catalog(os.path.join(out, "catalog")).sort_by("id")
 
 
 def test_plan_tasks_cover_every_part_once_in_order():
@@ -74,7 +73,7 @@ def test_bounded_graph_equals_the_per_part_graph(meds_path, tmp_path):
     plan = plan_run(spec, max_tasks=2)
     assert len(plan.tasks) == 2 and plan.n_parts == 5
     bounded = _sync(spec, plan=plan)
-    assert _bits(tmp_path / "a") == _bits(tmp_path / "b")
+    assert_tables_equal(_catalog(tmp_path / "a"), _catalog(tmp_path / "b"))
     for name, var in per_part.sums.dataset.data_vars.items():
         np.testing.assert_allclose(var.values, bounded.sums.dataset[name].values, rtol=1e-12,
                                    atol=1e-12, err_msg=name)
@@ -148,13 +147,13 @@ def test_layouts_are_checked_on_the_workers_not_the_driver(meds_path, tmp_path, 
         raise AssertionError("the driver checked a MEDS layout")
 
     _sync(_spec(meds_path, tmp_path / "ref"))
-    want = _bits(str(tmp_path / "ref"))
+    want = _catalog(tmp_path / "ref")
     monkeypatch.setattr(meds, "_check_file_geometry", refuse)
     with dask_client(workers=1, quiet=True) as client:
         plan = plan_run(_spec(meds_path, tmp_path / "run"), client=client)
         assert all(inp.source.layout_checked for inp in plan.inputs)
         run_survey(_spec(meds_path, tmp_path / "run"), client=client, progress=False, plan=plan)
-    assert _bits(str(tmp_path / "run")) == want
+    assert_tables_equal(_catalog(tmp_path / "run"), want)
     with pytest.raises(AssertionError, match="driver checked"):  # the patch is in force here
         plan_run(_spec(meds_path, tmp_path / "sync"))
 

@@ -15,14 +15,7 @@ from mcalflow.sims import masks
 from mcalflow.sims.config import SimConfig
 from mcalflow.sims.design import Member, design_members
 from mcalflow.sims.ellipticity import add_shear_distortion, add_shear_g, pe_modulus_cdf, sample_e
-from mcalflow.sims.paths import shared_data_dir
 from mcalflow.sims.toy import ToyConfig, toy_catalog
-
-needs_data = pytest.mark.skipif(
-    not (shared_data_dir() / "cosmos_fits").is_dir(),
-    reason=f"shared simulation data not found at {shared_data_dir()} "
-    "(set MCALFLOW_SHARED_DATA to the folder with cosmos_fits/ and galsim_real/)",
-)
 
 ROUND_PSF = galsim.Moffat(beta=3.5, fwhm=0.9)
 
@@ -38,7 +31,7 @@ def test_design_members_names_and_signs():
         design_members(False, negate_noise=True)
 
 
-@needs_data
+@pytest.mark.needs_shared_data
 def test_paired_members_share_and_negate_noise():
     from mcalflow.sims.render import draw_object, render_noiseless, render_range
 
@@ -62,7 +55,7 @@ def test_paired_members_share_and_negate_noise():
         assert abs(np.corrcoef(out["plus"].noise[k].ravel(), noise.ravel())[0, 1]) < 0.15
 
 
-@needs_data
+@pytest.mark.needs_shared_data
 def test_rotated_members_are_rotations_of_the_galaxy():
     from mcalflow.sims.render import draw_object, render_noiseless
 
@@ -85,7 +78,7 @@ def test_rotated_members_are_rotations_of_the_galaxy():
 
 
 # ---------------------------------------------------------- reproducibility
-@needs_data
+@pytest.mark.needs_shared_data
 def test_any_slice_regenerates_identically(tmp_path):
     from mcalflow.io.meds import MEDSFile
     from mcalflow.sims.render import render_range
@@ -114,7 +107,7 @@ def test_sample_e_follows_pe():
     assert stats.kstest(angle / np.pi, "uniform").pvalue > 1e-3
 
 
-@needs_data
+@pytest.mark.needs_shared_data
 def test_bdk_parameter_distributions():
     from mcalflow.sims.render import draw_object
 
@@ -164,7 +157,7 @@ def test_shear_addition_formulas():
 
 
 # ------------------------------------------------------- outputs and the CLI
-@needs_data
+@pytest.mark.needs_shared_data
 def test_cli_writes_paired_meds_truth_and_sim_json(tmp_path):
     from mcalflow.io.meds import MEDSFile
     from mcalflow.sims import cli
@@ -195,7 +188,35 @@ def test_cli_writes_paired_meds_truth_and_sim_json(tmp_path):
     assert (truth.groupby("id")["group"].nunique() == 1).all()
 
 
-@needs_data
+@pytest.mark.needs_shared_data
+def test_files_are_the_same_bytes_whatever_the_workers(tmp_path):
+    """`mcalflow sim --workers 2` renders on the LocalCluster of `mcalflow run` and writes
+    the bytes `--workers 1` writes in-process, with other chunks and both passes of the
+    preselection."""
+    from mcalflow.cli import main
+
+    design = ["sim", "bdk", "--n", "14", "--seed", "3", "--shear", "0.02", "0", "--paired",
+              "--stars", "0.2", "--bad-pixels", "0.3", "--preselect", "3", "--quiet"]
+    assert main([*design, "--out", str(tmp_path / "one")]) == 0
+    assert main([*design, "--out", str(tmp_path / "two"), "--workers", "2",
+                 "--chunk-size", "4"]) == 0
+    files = sorted(p.name for p in (tmp_path / "one").iterdir())
+    assert files == sorted(p.name for p in (tmp_path / "two").iterdir())
+    assert {"plus.fits", "minus.fits", "truth.parquet", "sim.json"} <= set(files)
+    for name in files:
+        one, two = ((tmp_path / d / name).read_bytes() for d in ("one", "two"))
+        assert one == two, name
+
+
+def test_sim_without_a_cluster_has_no_dashboard(capsys):
+    from mcalflow.cli import main
+
+    argv = ["sim", "bdk", "--n", "2", "--out", "unused", "--dashboard-address", "127.0.0.1:0"]
+    assert main(argv) == 2
+    assert "--dashboard-address is for a LocalCluster" in capsys.readouterr().err
+
+
+@pytest.mark.needs_shared_data
 def test_preselection_removes_the_same_galaxies_from_all_members(tmp_path):
     pytest.importorskip("mcalflow.measure.am")
     from mcalflow.io.meds import MEDSFile
@@ -215,15 +236,15 @@ def test_preselection_removes_the_same_galaxies_from_all_members(tmp_path):
         np.testing.assert_array_equal(f.read_batch(0, len(f)).ids, kept)
 
 
-@needs_data
+@pytest.mark.needs_shared_data
 def test_rg_objects_and_fields():
-    from mcalflow.sims.render import field_shear, noise_fields, render_range
+    from mcalflow.sims.render import draw_noise, field_shear, render_range
 
     cfg = SimConfig(kind="rg", n=3, seed=1, shear=None, field_size=2)
     truth, out = render_range(cfg, 0, 3)
     img = out["sim"].image
     assert np.isfinite(img).all()
-    model = img - np.array([noise_fields(cfg, i)[0] for i in range(3)])
+    model = img - np.array([draw_noise(cfg, i)[0] for i in range(3)])
     fluxes = np.array([r["flux"] for r in truth])
     # most of the flux lands on the 48x48 stamp (some wings fall outside)
     np.testing.assert_allclose(model.sum(axis=(1, 2)), fluxes, rtol=0.15)
@@ -298,7 +319,7 @@ def test_toy_run_writes_members_and_sim_json(tmp_path):
     np.testing.assert_array_equal(tabs["plus"].column("id"), tabs["minus_rot"].column("id"))
 
 
-@needs_data
+@pytest.mark.needs_shared_data
 def test_truth_shear_has_the_sign_measured_in_the_meds_sky_frame(tmp_path):
     pytest.importorskip("mcalflow.measure.am")
     from mcalflow.io.meds import MEDSFile

@@ -4,11 +4,11 @@ from __future__ import annotations
 
 import galsim
 import numpy as np
-from simple_sims import ring_batch, star_batch
 
 from mcalflow import MetacalConfig, StampBatch, measure_batch
 from mcalflow.metacal.missing import replace_masked
 from mcalflow.stamps import pixel_jacobian
+from mcalflow.testing import ring_batch, star_batch
 
 
 def test_stars_have_zero_response():

@@ -6,25 +6,19 @@ import pytest
 from mcalflow.stats.bias import fit_mc, fit_nonlinear, paired_mc, weighted_lstsq
 from mcalflow.stats.estimate import jackknife_cov
 from mcalflow.stats.sums import ShearSums
-from mcalflow.stats.synthetic import synthetic_catalog
+from mcalflow.testing import paired_synthetic_sums, synthetic_catalog
 
 CUTS = ["s2n > 10", "all"]
-
-
-def paired_sums(g_plus, g_minus, n=200_000, seed=3, **kw):
-    """The same galaxies sheared by g_plus and g_minus, summed into the two halves."""
-    plus = synthetic_catalog(n, g=g_plus, seed=seed, npatch=20, **kw)
-    minus = synthetic_catalog(n, g=g_minus, seed=seed, npatch=20, **kw)
-    a = ShearSums.from_table(plus, CUTS, patch="patch", half="plus")
-    b = ShearSums.from_table(minus, CUTS, patch="patch", half="minus")
-    return a + b, plus, minus
+#: the paired synthetic design of these tests: 20 patches, one seed for both halves
+PAIRED = dict(n=200_000, seed=3, npatch=20)
 
 
 @pytest.mark.parametrize("g_true", [(0.02, 0.0), (0.0, 0.02), (0.015, -0.01)])
 def test_paired_mc_recovers_injected_bias(g_true):
     m0, c0 = 0.02, np.array([3e-4, -2e-4])
     gt = np.asarray(g_true)
-    sums, _, _ = paired_sums((1 + m0) * gt + c0, -(1 + m0) * gt + c0, nring=2, ns2n=8)
+    sums = paired_synthetic_sums(CUTS, (1 + m0) * gt + c0, -(1 + m0) * gt + c0,
+                                 **PAIRED, nring=2, ns2n=8)
     res = paired_mc(sums, g_true)
     row = res.loc["s2n > 10"]
     assert abs(row.m - m0) < max(4 * row.m_err, 2e-3), row
@@ -41,7 +35,9 @@ def test_paired_mc_recovers_injected_bias(g_true):
 
 def test_paired_mc_jackknife_matches_brute_force():
     g = np.array([0.02, 0.0])
-    sums, plus, minus = paired_sums(g, -g, n=20_000)
+    kw = PAIRED | {"n": 20_000}
+    sums = paired_synthetic_sums(CUTS, g, -g, **kw)
+    plus, minus = (synthetic_catalog(g=sign * g, **kw) for sign in (1, -1))
     res = paired_mc(sums, g).loc["s2n > 10"]
 
     def m_without(k):
@@ -59,7 +55,7 @@ def test_paired_mc_needs_halves():
     s = ShearSums.from_table(synthetic_catalog(100), CUTS)
     with pytest.raises(ValueError, match="half"):
         paired_mc(s, (0.02, 0))
-    sums, _, _ = paired_sums((0.02, 0), (-0.02, 0), n=1000)
+    sums = paired_synthetic_sums(CUTS, (0.02, 0), (-0.02, 0), **PAIRED | {"n": 1000})
     with pytest.raises(ValueError, match="nonzero"):
         paired_mc(sums, (0, 0))
 

@@ -5,42 +5,16 @@ import pytest
 
 from mcalflow.stats.estimate import format_table, jackknife_cov
 from mcalflow.stats.sums import ShearSums
-from mcalflow.stats.synthetic import synthetic_catalog
+from mcalflow.testing import brute_force_shear, synthetic_catalog
 
 STEP = 0.01
-
-
-def brute_force(cat, threshold, rows=None):
-    """<e>, R_gamma, R_S and gamma straight from the table (unit weights, finite e)."""
-    rows = np.ones(len(cat["id"]), bool) if rows is None else rows
-
-    def sel(t):
-        return rows & (cat[f"s2n_{t}"] > threshold)
-
-    def mean(q, mask):
-        return np.array([cat[f"e1_{q}"][mask].mean(), cat[f"e2_{q}"][mask].mean()])
-
-    e = mean("noshear", sel("noshear"))
-    R = np.column_stack(
-        [
-            (mean(p, sel("noshear")) - mean(m, sel("noshear"))) / (2 * STEP)
-            for p, m in (("1p", "1m"), ("2p", "2m"))
-        ]
-    )
-    RS = np.column_stack(
-        [
-            (mean("noshear", sel(p)) - mean("noshear", sel(m))) / (2 * STEP)
-            for p, m in (("1p", "1m"), ("2p", "2m"))
-        ]
-    )
-    return e, R, RS, np.linalg.solve(R + RS, e)
 
 
 def test_estimate_matches_brute_force_and_jackknife():
     cat = synthetic_catalog(20000, seed=4, npatch=12)
     s = ShearSums.from_table(cat, ["s2n > 15"], patch="patch", step=STEP)
     row = s.estimate().loc["s2n > 15"]
-    e, R, RS, g = brute_force(cat, 15)
+    e, R, RS, g = brute_force_shear(cat, 15, step=STEP)
     np.testing.assert_allclose([row.e1, row.e2], e, rtol=1e-10)
     np.testing.assert_allclose([[row.R11, row.R12], [row.R21, row.R22]], R, rtol=1e-9)
     np.testing.assert_allclose(
@@ -49,7 +23,7 @@ def test_estimate_matches_brute_force_and_jackknife():
     np.testing.assert_allclose([row.g1, row.g2], g, rtol=1e-9)
     assert row.N == (cat["s2n_noshear"] > 15).sum()
     # jackknife: recompute gamma without each patch from the table itself
-    loo = np.array([brute_force(cat, 15, cat["patch"] != k)[3] for k in range(12)])
+    loo = np.array([brute_force_shear(cat, 15, cat["patch"] != k, STEP).g for k in range(12)])
     k = len(loo)
     var = (k - 1) / k * ((loo - loo.mean(0)) ** 2).sum(0)
     np.testing.assert_allclose([row.g1_err, row.g2_err], np.sqrt(var), rtol=1e-8)

@@ -5,29 +5,9 @@ import pytest
 
 from mcalflow.stats.response import response_weighted_mean, two_point_response
 from mcalflow.stats.sums import ShearSums
-from mcalflow.stats.synthetic import synthetic_catalog
+from mcalflow.testing import brute_force_shear, synthetic_catalog
 
 STEP = 0.01
-
-
-def mean_response(cat, threshold, rows=None):
-    """R_gamma + R_S directly from the table."""
-    rows = np.ones(len(cat["id"]), bool) if rows is None else rows
-
-    def sel(t):
-        return rows & (cat[f"s2n_{t}"] > threshold)
-
-    def mean(q, mask):
-        return np.array([cat[f"e1_{q}"][mask].mean(), cat[f"e2_{q}"][mask].mean()])
-
-    pairs = (("1p", "1m"), ("2p", "2m"))
-    R = np.column_stack(
-        [(mean(p, sel("noshear")) - mean(m, sel("noshear"))) / (2 * STEP) for p, m in pairs]
-    )
-    RS = np.column_stack(
-        [(mean("noshear", sel(p)) - mean("noshear", sel(m))) / (2 * STEP) for p, m in pairs]
-    )
-    return R + RS
 
 
 def test_two_point_response_brute_force():
@@ -36,7 +16,7 @@ def test_two_point_response_brute_force():
     sa = ShearSums.from_table(a, ["s2n > 10", "s2n > 20"], patch="patch")
     sb = ShearSums.from_table(b, ["s2n > 15"], patch="patch")
     res = two_point_response(sa, sb)
-    ra, rb = mean_response(a, 10), mean_response(b, 15)
+    ra, rb = brute_force_shear(a, 10).R, brute_force_shear(b, 15).R
     np.testing.assert_allclose(res.R_a, ra, rtol=1e-9)
     np.testing.assert_allclose(res.R_b, rb, rtol=1e-9)
     np.testing.assert_allclose(res.RR, np.outer(np.diag(ra), np.diag(rb)), rtol=1e-9)
@@ -44,8 +24,8 @@ def test_two_point_response_brute_force():
     # jackknife over the union of patches, dropping patch k from both samples
     samples = np.array(
         [
-            np.trace(mean_response(a, 10, a["patch"] != k))
-            * np.trace(mean_response(b, 15, b["patch"] != k))
+            np.trace(brute_force_shear(a, 10, a["patch"] != k).R)
+            * np.trace(brute_force_shear(b, 15, b["patch"] != k).R)
             / 4
             for k in range(10)
         ]
@@ -55,7 +35,7 @@ def test_two_point_response_brute_force():
     assert res.npatch == 10
     # auto: <R>^2, and another cut of the same sums
     auto = two_point_response(sa, cut_a="s2n > 20")
-    r20 = mean_response(a, 20)
+    r20 = brute_force_shear(a, 20).R
     np.testing.assert_allclose(auto.RR_scalar, (np.trace(r20) / 2) ** 2, rtol=1e-9)
     cross = two_point_response(sa, cut_a="s2n > 10", cut_b="s2n > 20")
     np.testing.assert_allclose(cross.RR_scalar, np.trace(ra) * np.trace(r20) / 4, rtol=1e-9)

@@ -9,7 +9,7 @@ from hypothesis import strategies as st
 
 from mcalflow.config import TYPES
 from mcalflow.stats.sums import ShearSums
-from mcalflow.stats.synthetic import synthetic_catalog
+from mcalflow.testing import assert_sums_allclose, synthetic_catalog
 
 CUTS = ["all", "s2n > 12 & T_ratio > 0.8", "flags == 0"]
 
@@ -22,18 +22,6 @@ def _cat(n=3000, seed=0, nan_fraction=0.05, npatch=7):
 
 def _subset(cat, idx):
     return {k: v[idx] for k, v in cat.items()}
-
-
-def assert_sums_close(a: ShearSums, b: ShearSums, rtol=1e-12):
-    da, db = a.dataset, b.dataset
-    assert list(da.data_vars) == list(db.data_vars)
-    np.testing.assert_array_equal(da["patch"], db["patch"])
-    np.testing.assert_array_equal(da["nobj"].values, db["nobj"].values)
-    for v in da.data_vars:
-        x, y = da[v].values, db[v].values
-        scale = np.abs(y).max() if y.size else 0.0
-        np.testing.assert_allclose(x, y, rtol=rtol, atol=rtol * scale, err_msg=v)
-    assert da.attrs == db.attrs
 
 
 def test_sums_match_brute_force():
@@ -109,7 +97,7 @@ def test_merge_equals_whole(seed, nparts, weighted, paired):
         ShearSums.from_table(_subset(cat, part == k), CUTS, **kw) for k in rng.permutation(nparts)
     ]
     merged = sum(pieces)
-    assert_sums_close(merged, whole)
+    assert_sums_allclose(merged, whole)
     # every estimate is independent of the partition
     pd.testing.assert_frame_equal(merged.estimate(), whole.estimate(), rtol=1e-9, atol=1e-13)
     pd.testing.assert_frame_equal(
@@ -124,17 +112,17 @@ def test_merge_is_associative_and_commutative():
     cat = _cat()
     idx = np.array_split(np.arange(len(cat["id"])), 3)
     a, b, c = (ShearSums.from_table(_subset(cat, i), CUTS, patch="patch") for i in idx)
-    assert_sums_close((a + b) + c, a + (b + c))
-    assert_sums_close(a + b, b + a)
-    assert_sums_close(a + ShearSums.empty(CUTS), a)
+    assert_sums_allclose((a + b) + c, a + (b + c))
+    assert_sums_allclose(a + b, b + a)
+    assert_sums_allclose(a + ShearSums.empty(CUTS), a)
 
 
 def test_input_types_agree():
     cat = _cat(n=500)
     ref = ShearSums.from_table(cat, CUTS, patch="patch")
-    assert_sums_close(ShearSums.from_table(pa.table(cat), CUTS, patch="patch"), ref)
-    assert_sums_close(ShearSums.from_table(pd.DataFrame(cat), CUTS, patch="patch"), ref)
-    assert_sums_close(ShearSums.from_table(cat, CUTS, patch=cat["patch"]), ref)
+    assert_sums_allclose(ShearSums.from_table(pa.table(cat), CUTS, patch="patch"), ref)
+    assert_sums_allclose(ShearSums.from_table(pd.DataFrame(cat), CUTS, patch="patch"), ref)
+    assert_sums_allclose(ShearSums.from_table(cat, CUTS, patch=cat["patch"]), ref)
 
 
 def test_patch_none_and_npatch():
@@ -165,9 +153,9 @@ def test_halves():
     s = ShearSums.from_table(cat, CUTS, patch="patch", half=half)
     plus = ShearSums.from_table(_subset(cat, half == "plus"), CUTS, patch="patch", half="plus")
     minus = ShearSums.from_table(_subset(cat, half == "minus"), CUTS, patch="patch", half="minus")
-    assert_sums_close(plus + minus, s)
+    assert_sums_allclose(plus + minus, s)
     signs = np.where(half == "plus", 1, -1)
-    assert_sums_close(ShearSums.from_table(cat, CUTS, patch="patch", half=signs), s)
+    assert_sums_allclose(ShearSums.from_table(cat, CUTS, patch="patch", half=signs), s)
     assert s.dataset["nobj"].sel(half="minus", cut="all", type="noshear").sum() == 134
 
 
@@ -181,7 +169,7 @@ def test_netcdf_round_trip(tmp_path):
         back = ShearSums.open(path)
         assert back == s
         assert back.cuts == CUTS and back.step == 0.02
-        assert_sums_close(back + back, s + s)
+        assert_sums_allclose(back + back, s + s)
 
 
 def test_size_independent_of_rows():
@@ -193,8 +181,6 @@ def test_size_independent_of_rows():
 def test_adding_sums_of_one_layout_equals_the_aligned_sum():
     """The fast path (same coordinates: add the arrays) gives the numbers of xr.align + +."""
     import xarray as xr
-
-    from mcalflow.stats.synthetic import synthetic_catalog
 
     kw = dict(cuts=["s2n > 10", "all"], patch=np.arange(500) % 7, npatch=7, step=0.01,
               half="plus")

@@ -13,12 +13,7 @@ import pytest
 
 from mcalflow.config import MetacalConfig
 from mcalflow.sims.config import SimConfig
-from mcalflow.sims.paths import shared_data_dir
-
-needs_data = pytest.mark.skipif(
-    not (shared_data_dir() / "cosmos_fits").is_dir(),
-    reason=f"shared simulation data not found at {shared_data_dir()}",
-)
+from mcalflow.testing import assert_tables_equal
 
 #: what the written and streamed runs share: 8 galaxies x 4 members, parts of 5 (the
 #: second part of every member is a partial one), stars and bad pixels on
@@ -40,14 +35,6 @@ def _parts(run_dir) -> dict:
             for name in sorted(os.listdir(cat)) if name.endswith(".parquet")}
 
 
-def _assert_bitwise(a, b, label: str) -> None:
-    assert a.column_names == b.column_names, label
-    assert a.num_rows == b.num_rows, label
-    for name in a.column_names:
-        x, y = a.column(name).to_numpy(), b.column(name).to_numpy()
-        assert np.array_equal(x.view(np.int64), y.view(np.int64)), (label, name)
-
-
 def _assert_close(a, b, label: str) -> None:
     for name in a.column_names:
         x, y = a.column(name).to_numpy(), b.column(name).to_numpy()
@@ -58,7 +45,7 @@ def _assert_close(a, b, label: str) -> None:
                                        err_msg=f"{label} {name}")
 
 
-@needs_data
+@pytest.mark.needs_shared_data
 def test_streamed_objects_are_the_written_objects(tmp_path, capsys):
     """Object k of `mcalflow validate bdk` is object k of `mcalflow sim bdk` + `mcalflow run`.
 
@@ -87,7 +74,7 @@ def test_streamed_objects_are_the_written_objects(tmp_path, capsys):
             if dtype:
                 _assert_close(streamed[name], table, name)
             else:
-                _assert_bitwise(streamed[name], table, name)
+                assert_tables_equal(streamed[name], table)
 
     # the same numbers end to end (the sums add the same rows in another task order)
     a = json.loads((tmp_path / "streamed" / "summary.json").read_text())
@@ -115,7 +102,7 @@ def _sync_validation(cfg, out, **kw):
         return run_validation(spec, progress=False)
 
 
-@needs_data
+@pytest.mark.needs_shared_data
 def test_streamed_run_resumes_by_parts_and_refuses_a_changed_simulation(tmp_path):
     from mcalflow.errors import RunError
     from mcalflow.stats.sums import ShearSums
@@ -132,7 +119,7 @@ def test_streamed_run_resumes_by_parts_and_refuses_a_changed_simulation(tmp_path
     after = _parts(tmp_path / "v")
     assert sorted(after) == sorted(before)
     for name in before:
-        _assert_bitwise(before[name], after[name], name)
+        assert_tables_equal(before[name], after[name])
     sums_after = ShearSums.open(tmp_path / "v" / "sums.nc")
     for name, var in sums_before.dataset.data_vars.items():
         np.testing.assert_array_equal(var.values, sums_after.dataset[name].values, err_msg=name)
@@ -157,7 +144,7 @@ def test_streamed_run_resumes_by_parts_and_refuses_a_changed_simulation(tmp_path
     assert fresh.summary["resumed_parts"] == 0
 
 
-@needs_data
+@pytest.mark.needs_shared_data
 def test_members_of_a_range_share_a_task_and_one_rendering(monkeypatch):
     from mcalflow.pipeline.graph import InputPlan, Layout, task_parts
     from mcalflow.pipeline.validate import design_tasks

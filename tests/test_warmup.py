@@ -7,9 +7,6 @@ import subprocess
 import sys
 import textwrap
 
-from mcalflow.demo import simulate_exponentials
-from mcalflow.io import write_meds
-
 # a "worker": measure the run's input and report every numba dispatcher that compiled
 # instead of loading from the cache
 WORKER = textwrap.dedent("""
@@ -40,9 +37,8 @@ def _python(script, path, cache_dir):
     return proc
 
 
-def test_driver_compiles_once_and_workers_load_the_cache(tmp_path):
-    path = str(tmp_path / "gal.fits")
-    write_meds(path, simulate_exponentials(6, (0.02, 0.0), noise=5.0, seed=4, ring=False))
+def test_driver_compiles_once_and_workers_load_the_cache(tmp_path, noisy_meds):
+    path = noisy_meds(6)
     cache = tmp_path / "numba-cache"  # empty: as after an install
     first = _python(DRIVER, path, cache)
     assert "compiling numba kernels" in first.stderr  # the user is told what happens

@@ -22,10 +22,10 @@ import time
 import numpy as np
 
 from mcalflow.config import ESTIMATORS, MetacalConfig
-from mcalflow.demo import simulate_exponentials
 from mcalflow.io import write_meds
 from mcalflow.pipeline.warmup import warm_kernels
 from mcalflow.stamps import StampBatch
+from mcalflow.testing import exponential_batch
 
 
 def _with_noise_and_mask(batch: StampBatch) -> StampBatch:
@@ -42,7 +42,7 @@ def main() -> int:
     if not os.environ.get("NUMBA_CACHE_DIR"):
         print("warm_numba: NUMBA_CACHE_DIR is not set", file=sys.stderr)
         return 2
-    plain = simulate_exponentials(4, (0.02, 0.0), noise=0.05, seed=1, ring=False)
+    plain = exponential_batch(4, (0.02, 0.0), noise=0.05, seed=1, ring=False)
     t0 = time.perf_counter()
     with tempfile.TemporaryDirectory() as tmp:
         for name, batch in (("plain", plain), ("noise+bmask", _with_noise_and_mask(plain))):

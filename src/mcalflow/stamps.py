@@ -23,6 +23,8 @@ MIN_STAMP = 4
 #: |det J| below this fraction of ``sum(J**2) / 2`` is singular: 1 for a square pixel, and
 #: 1e-6 means one pixel axis a million times shorter than the other
 SINGULAR_JACOBIAN = 1e-6
+#: a PSF whose sum is this close to 1 is taken as already normalised (kept bit for bit)
+PSF_UNIT_TOL = 1e-12
 #: pixel scales ``sqrt|det J|`` (arcsec) beyond any instrument, whatever the angle unit: garbage
 PIXEL_SCALE_RANGE = (1e-8, 1e8)
 
@@ -249,7 +251,11 @@ class StampBatch:
         psf_sum = np.where(psf_ok, np.nansum(np.where(np.isfinite(psf), psf, 0), axis=(1, 2)), 0)
         psf_ok &= psf_sum > 0
         flags[~psf_ok] |= F.BAD_PSF
-        norm = np.where(psf_ok, psf_sum, 1.0)[:, None, None]
+        # a PSF already at unit sum to rounding (as mcalflow writes them) is kept as
+        # given: dividing by a sum of 1 +/- 1e-16 again would flip last bits, and a
+        # write/read round trip would not be exact
+        unit = psf_ok & (np.abs(psf_sum - 1.0) < PSF_UNIT_TOL)
+        norm = np.where(psf_ok & ~unit, psf_sum, 1.0)[:, None, None]
         psf = np.where(psf_ok[:, None, None], psf / norm, 0.0)
 
         outside = np.zeros(n, dtype=bool)

@@ -27,7 +27,6 @@ import numpy as np
 from mcalflow import flags as F
 from mcalflow.errors import InputNotFoundError, MEDSError
 from mcalflow.io import meds_layout as L
-from mcalflow.io.assemble import batch_from_stored
 from mcalflow.io.protocol import check_range, input_stem
 from mcalflow.stamps import MIN_STAMP, StampBatch, bad_jacobians, pixel_jacobian
 
@@ -212,7 +211,7 @@ class MEDSFile:
         pcol0 = np.where(psf_ok, pcol + preader.offset[:, 1], (pmax[1] - 1) / 2)
         flags = np.where(ok & ~(img_ok & psf_ok), F.BAD_GEOMETRY, 0).astype(np.int64)
 
-        return batch_from_stored(
+        return StampBatch.from_arrays(
             image, weight, psf, jacobian=jac, row0=row0, col0=col0, psf_row0=prow0,
             psf_col0=pcol0, bmask=bmask, ids=np.asarray(od["id"], dtype=np.int64), noise=noise,
             ra=od["ra"] if "ra" in cols else None, dec=od["dec"] if "dec" in cols else None,

@@ -18,7 +18,6 @@ import numpy as np
 import xarray as xr
 
 from mcalflow.errors import InputNotFoundError, ZarrStoreError
-from mcalflow.io.assemble import batch_from_stored
 from mcalflow.io.protocol import check_range, input_stem
 from mcalflow.stamps import StampBatch
 
@@ -156,7 +155,7 @@ class ZarrStamps:
         def get(name):
             return ds[name].values if name in ds.variables else None
 
-        return batch_from_stored(
+        return StampBatch.from_arrays(
             get("image"), get("weight"), get("psf"),
             jacobian=ds["jacobian"].transpose("obj", "uv", "rowcol").values,
             row0=get("row0"), col0=get("col0"), psf_row0=get("psf_row0"),

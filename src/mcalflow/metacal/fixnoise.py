@@ -26,10 +26,10 @@ def object_rng(seed: int, object_id: int) -> np.random.Generator:
     return np.random.default_rng(np.random.SeedSequence([int(seed) & mask, int(object_id) & mask]))
 
 
-def noise_fields(
+def fixnoise_fields(
     weight: np.ndarray, ids: np.ndarray, seed: int, noise: np.ndarray | None = None
 ) -> np.ndarray:
-    """Noise realisations for fixnoise, one per object.
+    """The fixnoise noise field of every object: the data's own, or drawn from ``(seed, id)``.
 
     Parameters
     ----------

@@ -15,7 +15,7 @@ import numpy as np
 from mcalflow import flags as F
 from mcalflow.config import MetacalConfig
 from mcalflow.errors import McalflowValueError
-from mcalflow.metacal.fixnoise import noise_fields
+from mcalflow.metacal.fixnoise import fixnoise_fields
 from mcalflow.metacal.kernels import Kernels, make_kernels, psf_moments
 from mcalflow.metacal.missing import replace_masked
 from mcalflow.stamps import StampBatch
@@ -98,8 +98,8 @@ def get_metacal(batch: StampBatch, config: MetacalConfig | None = None) -> Metac
     todo = np.flatnonzero(flags == 0)
     noise = None
     if config.fixnoise and len(todo):
-        noise = noise_fields(batch.weight[todo], batch.ids[todo], config.seed,
-                             None if batch.noise is None else batch.noise[todo])
+        noise = fixnoise_fields(batch.weight[todo], batch.ids[todo], config.seed,
+                                None if batch.noise is None else batch.noise[todo])
     if len(todo):
         out, ok = _engine(config.engine)(
             image[todo], batch.psf[todo], batch.jacobian[todo], batch.row0[todo],

@@ -118,14 +118,24 @@ def dashboard_warning(address: str) -> str | None:
             f"without authentication")
 
 
-def add_cluster_arguments(parser: argparse.ArgumentParser) -> None:
+def add_cluster_arguments(parser: argparse.ArgumentParser, default_workers: int = 2,
+                          workers_help: str | None = None) -> None:
     """Add ``--workers | --scheduler | --cluster``, ``--dashboard-address``, ``--tls-*``.
 
     :func:`cluster_options` turns the parsed values into :func:`dask_client` arguments.
+
+    Parameters
+    ----------
+    parser : argparse.ArgumentParser
+    default_workers : int
+        Default of ``--workers``.
+    workers_help : str, optional
+        Help of ``--workers`` (default: LocalCluster worker processes, one thread each).
     """
     where = parser.add_mutually_exclusive_group()
-    where.add_argument("--workers", type=positive_int, default=2, metavar="N",
-                       help="LocalCluster worker processes, one thread each (default 2)")
+    where.add_argument("--workers", type=positive_int, default=default_workers, metavar="N",
+                       help=workers_help or f"LocalCluster worker processes, one thread each "
+                                            f"(default {default_workers})")
     where.add_argument("--scheduler", metavar="ADDRESS",
                        help="address of an existing scheduler: tcp://host:port, or "
                             "tls://host:port with certificates (--tls-* or Dask's config)")

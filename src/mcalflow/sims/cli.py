@@ -5,6 +5,9 @@ from __future__ import annotations
 import argparse
 import sys
 from pathlib import Path
+from typing import Any
+
+from mcalflow.pipeline.cluster import add_cluster_arguments
 
 
 def register(sub) -> None:
@@ -108,7 +111,10 @@ def _image_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--paired", action="store_true", help="+g and -g members")
     p.add_argument("--preselect", type=float, default=None, metavar="S2N",
                    help="keep objects with admom S/N above this (decided on 'plus')")
-    p.add_argument("--workers", type=int, default=1, help="processes (1: synchronous)")
+    # --workers | --scheduler | --cluster, --dashboard-address, --tls-*: as `mcalflow run`
+    add_cluster_arguments(p, default_workers=1, workers_help=(
+        "LocalCluster worker processes, one thread each (default 1: no cluster, the "
+        "chunks are rendered in this process)"))
     p.add_argument("--chunk-size", type=int, default=None,
                    help="objects per task (default: ~8 tasks per worker, 10..500)")
     p.add_argument("--zarr", action="store_true", help="also write <member>.zarr stores")
@@ -117,22 +123,50 @@ def _image_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
+def cluster_for(args: argparse.Namespace) -> dict[str, Any] | None:
+    """The :func:`~mcalflow.pipeline.cluster.dask_client` options of ``mcalflow sim``'s
+    cluster arguments, or None to render in this process (``--workers 1``, the default).
+
+    Raises
+    ------
+    ClusterConfigError
+        As :func:`~mcalflow.pipeline.cluster.cluster_options`, and for
+        ``--dashboard-address`` without a cluster.
+    """
+    from mcalflow.errors import ClusterConfigError
+    from mcalflow.pipeline.cluster import cluster_options
+
+    options = cluster_options(args)
+    if options.get("workers") != 1:
+        return options
+    if args.dashboard_address:
+        raise ClusterConfigError("--dashboard-address is for a LocalCluster: give --workers "
+                                 "2 or more (--workers 1 renders in this process)")
+    return None
+
+
 def _run_image(args) -> int:
-    from mcalflow.errors import SharedDataMissing
+    import contextlib
+
+    from mcalflow.pipeline.cli import USER_ERRORS
+    from mcalflow.pipeline.cluster import dask_client
+    from mcalflow.sims.cosmos import SizeFluxKDE
     from mcalflow.sims.runner import run_sim
 
     cfg = sim_config(args, paired=args.paired, preselect=args.preselect,
                      field_size=args.field_size if args.kind == "rg" else None)
-    try:  # inputs from ../shared/data: one clear error before any worker starts
-        from mcalflow.sims.cosmos import SizeFluxKDE
-
-        SizeFluxKDE.cosmos()
-    except SharedDataMissing as err:
-        print(f"mcalflow sim: error: {err}", file=sys.stderr)
-        return 2
-    desc = run_sim(cfg, args.out, workers=args.workers, chunk_size=args.chunk_size,
-                   zarr=args.zarr, overwrite=args.overwrite, progress=not args.quiet,
-                   pixel_dtype="f4" if args.f4 else "f8")
+    with contextlib.ExitStack() as stack:
+        try:  # bad cluster options, inputs missing from ../shared/data, a scheduler that
+            # does not answer: one error line before any work
+            options = cluster_for(args)
+            SizeFluxKDE.cosmos()
+            client = None if options is None else stack.enter_context(dask_client(**options))
+        except USER_ERRORS as err:
+            print(f"mcalflow sim: error: {err}", file=sys.stderr)
+            return 2
+        desc = run_sim(cfg, args.out, client=client, chunk_size=args.chunk_size,
+                       zarr=args.zarr, overwrite=args.overwrite, progress=not args.quiet,
+                       pixel_dtype="f4" if args.f4 else "f8")
     names = ", ".join(m.name for m in desc.members)
     print(f"wrote {desc.n_written} of {desc.n} objects x [{names}] to {args.out}",
           file=sys.stderr)

@@ -33,10 +33,7 @@ def s2n_sample(n: int = 3000, seed: int = 1, chunk: int = 500) -> dict[str, np.n
 
 def plot_examples(path: Path, seed: int = 2, ncol: int = 6) -> Path:
     """Fig. 2: BDK and RG example stamps, noiseless and at the default noise level."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from matplotlib.figure import Figure  # not pyplot: the process's backend is left alone
 
     rows = []
     for kind in ("bdk", "rg"):
@@ -45,7 +42,8 @@ def plot_examples(path: Path, seed: int = 2, ncol: int = 6) -> Path:
         clean = [render_noiseless(cfg, draw_object(cfg, i), Member("sim")) for i in range(ncol)]
         rows.append((f"{kind.upper()} noiseless", clean))
         rows.append((f"{kind.upper()} with noise", list(out["sim"].image)))
-    fig, axes = plt.subplots(len(rows), ncol, figsize=(1.6 * ncol, 1.75 * len(rows)))
+    fig = Figure(figsize=(1.6 * ncol, 1.75 * len(rows)))
+    axes = fig.subplots(len(rows), ncol)
     for r, (label, images) in enumerate(rows):
         for c, img in enumerate(images):
             ax = axes[r, c]
@@ -56,19 +54,16 @@ def plot_examples(path: Path, seed: int = 2, ncol: int = 6) -> Path:
     fig.suptitle("mcalflow sims: BDK and RG examples (48x48, 0.263\"/pixel)", fontsize=9)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
-    plt.close(fig)
     return path
 
 
 def plot_s2n(path: Path, sample: dict[str, np.ndarray]) -> Path:
     """Fig. 3: histogram of S/N for the default BDK sim."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from matplotlib.figure import Figure  # not pyplot: the process's backend is left alone
 
     bins = np.logspace(0, 3, 61)
-    fig, ax = plt.subplots(figsize=(5, 3.5))
+    fig = Figure(figsize=(5, 3.5))
+    ax = fig.subplots()
     ok = sample["flags"] == 0
     ax.hist(sample["admom"][ok], bins=bins, histtype="step", lw=1.5,
             label=f"admom S/N, noisy ({ok.mean():.0%} measured)")
@@ -82,7 +77,6 @@ def plot_s2n(path: Path, sample: dict[str, np.ndarray]) -> Path:
     ax.legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
-    plt.close(fig)
     return path
 
 

@@ -149,7 +149,7 @@ def render_noiseless(cfg: SimConfig, obj: ObjectDraw, member: Member,
     return image.array.copy()
 
 
-def noise_fields(cfg: SimConfig, index: int) -> tuple[np.ndarray, np.ndarray]:
+def draw_noise(cfg: SimConfig, index: int) -> tuple[np.ndarray, np.ndarray]:
     """Image noise and the independent fixnoise field of object ``index``."""
     shape = (cfg.box_size, cfg.box_size)
     noise = stream(cfg, NOISE, index).normal(0.0, cfg.noise_sigma, shape)
@@ -246,7 +246,7 @@ def render_object(cfg: SimConfig, obj: ObjectDraw, members: list[Member],
     models = {} if models is None else models
     psf_prof = None if cfg.renderer == "kspace" else _psf_profile(obj)
     psf_img = psf_image(cfg, obj)
-    noise, fix = noise_fields(cfg, obj.index)
+    noise, fix = draw_noise(cfg, obj.index)
     centre = (cfg.box_size - 1) / 2.0
     ivar_ok = cfg.noise_sigma > 0
     ivar = 1.0 / cfg.noise_sigma**2 if ivar_ok else 1.0

@@ -5,16 +5,20 @@ with ``preselect`` a first, cheap pass renders only the reference member to meas
 S/N and fix which objects every file holds; the main pass then renders all members
 of the kept objects in waves of chunks and writes them straight into the MEDS
 writers. Memory is bounded by one wave and nothing is staged on disk, whatever ``n``.
+
+The chunks run in this process (no client) or on a Dask cluster, the one ``mcalflow
+run`` uses (:func:`mcalflow.pipeline.cluster.dask_client`: a LocalCluster of
+single-threaded processes, or an existing scheduler); the files are the same bytes
+either way, whatever the number of workers.
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
-from concurrent.futures import Executor, ProcessPoolExecutor
 from contextlib import ExitStack
 from functools import partial
-from multiprocessing import get_context
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import dask
 import dask.bag as db
@@ -26,6 +30,9 @@ from mcalflow.sims.design import Member, SimDescription
 from mcalflow.sims.preselect import measured_s2n, preselect_mask
 from mcalflow.sims.render import MemberArrays, render_range
 from mcalflow.stamps import StampBatch, pixel_jacobian
+
+if TYPE_CHECKING:
+    from distributed import Client
 
 #: object-member renderings per task (bounds the data a task sends back)
 TASK_RENDERINGS = 1600
@@ -52,9 +59,13 @@ def preselect_task(r: tuple[int, int], cfg: SimConfig) -> dict:
     return {"start": r[0], "s2n": s2n, "flags": flags, "model_s2n": a.model_s2n}
 
 
-def render_task(r: tuple[int, int], cfg: SimConfig, keep: np.ndarray | None) -> dict:
-    """All members of the kept objects of ``r[0]..r[1]``, plus their truth rows."""
-    sub = None if keep is None else keep[r[0]:r[1]]
+def render_task(item: tuple[tuple[int, int], np.ndarray | None], cfg: SimConfig) -> dict:
+    """All members of the kept objects of a range, plus their truth rows.
+
+    ``item`` is the range ``(start, stop)`` and which of its objects the preselection
+    kept (None: all), so a task carries its own slice of the mask, not the whole mask.
+    """
+    r, sub = item
     truth, members = render_range(cfg, r[0], r[1], keep=sub)
     return {"start": r[0], "truth": truth, "members": members,
             "ids": np.arange(r[0], r[1])[sub] if sub is not None else np.arange(r[0], r[1])}
@@ -71,15 +82,21 @@ def _chunks(n: int, size: int) -> list[tuple[int, int]]:
     return [(s, min(s + size, n)) for s in range(0, n, size)]
 
 
-def _compute(func: Callable, ranges: Sequence[tuple[int, int]], pool: Executor | None) -> list:
-    """Run ``func`` over index ranges as a Dask bag; results in range order."""
-    bag = db.from_sequence(list(ranges), npartitions=max(len(ranges), 1)).map(func)
-    if pool is None:
-        out = dask.compute(bag, scheduler="synchronous")[0]
-    else:
-        # chunksize=1: dask otherwise batches a wave of tasks into one process
-        out = dask.compute(bag, scheduler="processes", pool=pool, chunksize=1)[0]
+def _compute(func: Callable, items: Sequence, client: Client | None) -> list:
+    """Run ``func`` over ``items`` (one task each) as a Dask bag; results by ``"start"``.
+
+    ``client`` None runs the tasks one after the other in this process.
+    """
+    bag = db.from_sequence(list(items), npartitions=max(len(items), 1)).map(func)
+    out = dask.compute(bag, scheduler="synchronous" if client is None else client)[0]
     return sorted(out, key=lambda r: r["start"])
+
+
+def _worker_threads(client: Client | None) -> int:
+    """Threads that run tasks: 1 in this process, else the cluster's (at least 1)."""
+    if client is None:
+        return 1
+    return max(1, sum(client.nthreads().values()))
 
 
 def _progress(total: int, desc: str, enabled: bool):
@@ -120,9 +137,9 @@ def truth_table(cfg: SimConfig, base: pd.DataFrame, model_s2n: dict[str, np.ndar
     return pd.concat(frames, ignore_index=True)
 
 
-def run_sim(cfg: SimConfig, out: str | Path, workers: int = 1, chunk_size: int | None = None,
-            zarr: bool = False, overwrite: bool = False, progress: bool = True,
-            pixel_dtype: str = "f8") -> SimDescription:
+def run_sim(cfg: SimConfig, out: str | Path, *, client: Client | None = None,
+            chunk_size: int | None = None, zarr: bool = False, overwrite: bool = False,
+            progress: bool = True, pixel_dtype: str = "f8") -> SimDescription:
     """Generate a simulation into ``out``: MEDS per member, truth.parquet, sim.json.
 
     Parameters
@@ -130,10 +147,12 @@ def run_sim(cfg: SimConfig, out: str | Path, workers: int = 1, chunk_size: int |
     cfg : SimConfig
     out : path
         Output directory (created).
-    workers : int
-        1: synchronous; more: a pool of that many processes.
+    client : distributed.Client, optional
+        Render on this cluster (e.g. :func:`mcalflow.pipeline.cluster.dask_client`);
+        default: in this process, one chunk after the other. The files do not depend on
+        it.
     chunk_size : int, optional
-        Objects per task (default :func:`auto_chunk_size`).
+        Objects per task (default :func:`auto_chunk_size` for the cluster's threads).
     zarr : bool
         Also write ``<member>.zarr`` stamp stores.
     overwrite : bool
@@ -156,20 +175,17 @@ def run_sim(cfg: SimConfig, out: str | Path, workers: int = 1, chunk_size: int |
         raise FileExistsError(f"{out / 'sim.json'} exists; pass overwrite=True to replace it")
     members = cfg.members
     ref = reference_member(cfg)
-    ranges = _chunks(cfg.n, chunk_size or auto_chunk_size(cfg.n, workers, len(members)))
-    wave = max(1, 2 * workers)
+    threads = _worker_threads(client)
+    ranges = _chunks(cfg.n, chunk_size or auto_chunk_size(cfg.n, threads, len(members)))
+    wave = max(1, 2 * threads)
     with ExitStack() as stack:
-        pool = None
-        if workers > 1:  # GalSim holds the GIL in much of its Python layer: processes
-            ctx = get_context("spawn")
-            pool = stack.enter_context(ProcessPoolExecutor(workers, mp_context=ctx))
-
         keep, s2n = None, np.full(cfg.n, np.nan)
         ref_model_s2n = np.full(cfg.n, np.nan)
         if cfg.preselect is not None:
             bar = _progress(cfg.n, "preselect", progress)
             for lo in range(0, len(ranges), wave):
-                for r in _compute(partial(preselect_task, cfg=cfg), ranges[lo:lo + wave], pool):
+                for r in _compute(partial(preselect_task, cfg=cfg), ranges[lo:lo + wave],
+                                  client):
                     sl = slice(r["start"], r["start"] + len(r["s2n"]))
                     s2n[sl], ref_model_s2n[sl] = r["s2n"], r["model_s2n"]
                     bar.update(len(r["s2n"]))
@@ -195,9 +211,11 @@ def run_sim(cfg: SimConfig, out: str | Path, workers: int = 1, chunk_size: int |
         model_s2n = {m.name: np.full(cfg.n, np.nan) for m in members}
         model_s2n[ref.name][:] = ref_model_s2n  # preselected-out objects keep pass-1 values
         bar = _progress(cfg.n, f"{cfg.kind} x{len(members)}", progress)
+        task = partial(render_task, cfg=cfg)
         for lo in range(0, len(ranges), wave):
-            task = partial(render_task, cfg=cfg, keep=keep)
-            for r in _compute(task, ranges[lo:lo + wave], pool):
+            items = [(r, None if keep is None else keep[r[0]:r[1]])
+                     for r in ranges[lo:lo + wave]]
+            for r in _compute(task, items, client):
                 truth.extend(r["truth"])
                 ids = r["ids"]
                 for m in members:

@@ -10,8 +10,15 @@ from dataclasses import dataclass
 
 import numpy as np
 import pandas as pd
+import xarray as xr
 
-from mcalflow.stats.estimate import _shear_parts, jackknife_cov, occupied_patches, sum_arrays
+from mcalflow.stats.shear import (
+    jackknife_covariance,
+    jackknife_shear,
+    occupied,
+    sel,
+    total,
+)
 
 
 def paired_mc(sums, g_true, correct_selection: bool = True) -> pd.DataFrame:
@@ -43,34 +50,32 @@ def paired_mc(sums, g_true, correct_selection: bool = True) -> pd.DataFrame:
     gt = np.asarray(g_true, dtype=np.float64).reshape(2)
     if not np.any(gt != 0):
         raise ValueError(f"g_true must have a nonzero component (got {tuple(gt)})")
-    arr = sum_arrays(sums)
-    halves = [str(h) for h in sums.dataset["half"].values]
-    ip, im = halves.index("plus"), halves.index("minus")
-    total, loo = _shear_parts(arr, sums.step, correct_selection)
-    occ = occupied_patches(arr)
+    tot, loo = jackknife_shear(sums, correct_selection)
+    occ = occupied(sums)
+    true = xr.Variable("shear", gt)
+    true_nonzero = xr.Variable("shear", np.where(gt != 0, gt, np.nan))  # m_i NaN if g_i = 0
 
-    def params(g):  # g: [half, ..., comp] -> [..., 5] (m, m1, m2, c1, c2)
-        d = 0.5 * (g[ip] - g[im])
-        c = 0.5 * (g[ip] + g[im])
-        m = (d @ gt) / (gt @ gt) - 1.0
-        with np.errstate(divide="ignore", invalid="ignore"):
-            mi = np.where(gt != 0, d / np.where(gt != 0, gt, 1.0) - 1.0, np.nan)
-        return np.concatenate([m[..., None], mi, c], -1)
+    def params(g: xr.Variable) -> dict[str, xr.Variable]:
+        """m, m1, m2, c1, c2 from gamma of both halves (dims half, shear, ...)."""
+        plus, minus = sel(g, half="plus"), sel(g, half="minus")
+        d, c = 0.5 * (plus - minus), 0.5 * (plus + minus)
+        mi = d / true_nonzero - 1.0
+        return {
+            "m": total(d * true, "shear") / (gt @ gt) - 1.0,
+            "m1": sel(mi, shear="g1"),
+            "m2": sel(mi, shear="g2"),
+            "c1": sel(c, shear="g1"),
+            "c2": sel(c, shear="g2"),
+        }
 
-    p_tot = params(total.g)  # [cut, 5]
-    p_loo = params(loo.g)  # [patch, cut, 5]
-    rows = []
-    for c in range(len(sums.cuts)):
-        cov = jackknife_cov(p_loo[occ[:, c], c])
-        err = np.sqrt(np.diag(cov))
-        row = {}
-        for k, name in enumerate(("m", "m1", "m2", "c1", "c2")):
-            row[name] = p_tot[c, k]
-            row[f"{name}_err"] = err[k]
-        row["npatch"] = int(occ[:, c].sum())
-        rows.append(row)
-    cols = ["m", "m_err", "m1", "m1_err", "m2", "m2_err", "c1", "c1_err", "c2", "c2_err", "npatch"]
-    return pd.DataFrame(rows, index=pd.Index(sums.cuts, name="cut"))[cols]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        p_tot, p_loo = params(tot.g), params(loo.g)
+    cols = {}
+    for name in p_tot:
+        cols[name] = p_tot[name].values
+        cols[f"{name}_err"] = np.sqrt(jackknife_covariance(p_loo[name], occupied=occ).values)
+    cols["npatch"] = total(occ).values
+    return pd.DataFrame(cols, index=pd.Index(sums.cuts, name="cut"))
 
 
 @dataclass(frozen=True)

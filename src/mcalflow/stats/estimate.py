@@ -4,9 +4,15 @@
     <R_S>_ij     = (<e_i>^{S_jp} - <e_i>^{S_jm}) / (2 step)
     gamma        = (<R_gamma> + <R_S>)^{-1} <e>^S
 
-Jackknife: the leave-one-out sums are ``total - patch_k``; only patches holding
-objects (for that cut, in either half) are resampled, with the standard factor
-``(K - 1) / K``. Everything costs O(patches), never O(objects).
+The formulas and the jackknife live in :mod:`mcalflow.stats.shear` (in named dims);
+this module turns them into the per-cut table. Jackknife: the leave-one-out sums are
+``total - patch_k``; only patches holding objects (for that cut, in either half) are
+resampled, with the standard factor ``(K - 1) / K``. Everything costs O(patches), never
+O(objects).
+
+:func:`sum_arrays`, :func:`leave_one_out` and :func:`shear_from_sums` are the same
+computation on plain numpy arrays with positional axes, for callers that hold arrays
+(the dashboard's per-patch values).
 """
 
 from __future__ import annotations
@@ -15,11 +21,106 @@ from dataclasses import dataclass
 
 import numpy as np
 import pandas as pd
+import xarray as xr
 
-from mcalflow.config import TYPES
+from mcalflow.stats import shear
+from mcalflow.stats.shear import (
+    SHEARS,
+    jackknife_covariance,
+    jackknife_shear,
+    occupied,
+    sel,
+    variables,
+)
+from mcalflow.stats.sums import COMPS, HALVES
 
-_IDX = {t: i for i, t in enumerate(TYPES)}
-_PAIRS = (("1p", "1m"), ("2p", "2m"))  # shear component j -> (plus, minus) types
+
+def estimate(sums, correct_selection: bool = True) -> pd.DataFrame:
+    """Per-cut (and per-half) shear estimate with jackknife covariance.
+
+    Parameters
+    ----------
+    sums : ShearSums
+    correct_selection : bool
+        Include the selection response ``R_S``; False omits it (and its columns).
+
+    Returns
+    -------
+    pandas.DataFrame
+        Indexed by ``cut`` (``(half, cut)`` for paired sums), columns ``N`` (objects),
+        ``sum_w``, ``n_eff``, ``sigma_e``, ``e1, e2``, ``R11, R12, R21, R22``,
+        ``RS11 .. RS22`` (if corrected), ``g1, g2``, ``g1_err, g2_err``, ``cov_g12``,
+        ``npatch`` (occupied patches used by the jackknife).
+    """
+    tot, loo = jackknife_shear(sums, correct_selection)
+    occ = occupied(sums)
+    noshear = {
+        name: shear.total(sel(v, type="noshear"))
+        for name, v in variables(sums.dataset, ("nobj", "n", "w2", "ee_sel")).items()
+    }
+    n = noshear["n"]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        var_e = noshear["ee_sel"] / n - tot.e**2  # per component
+        cols = {
+            "N": noshear["nobj"],
+            "sum_w": n,
+            "n_eff": n**2 / noshear["w2"],
+            "sigma_e": np.sqrt(0.5 * (sel(var_e, comp="e1") + sel(var_e, comp="e2"))),
+            "e1": sel(tot.e, comp="e1"),
+            "e2": sel(tot.e, comp="e2"),
+        }
+    names = [("R", tot.R)] + ([("RS", tot.RS)] if correct_selection else [])
+    for name, resp in names:
+        for i, comp in enumerate(COMPS):
+            for j, shr in enumerate(SHEARS):
+                cols[f"{name}{i + 1}{j + 1}"] = sel(resp, comp=comp, shear=shr)
+    var_g = jackknife_covariance(loo.g, occupied=occ)  # var(g1), var(g2): dim shear
+    cols.update(
+        g1=sel(tot.g, shear="g1"),
+        g2=sel(tot.g, shear="g2"),
+        g1_err=np.sqrt(sel(var_g, shear="g1")),
+        g2_err=np.sqrt(sel(var_g, shear="g2")),
+        cov_g12=jackknife_covariance(sel(loo.g, shear="g1"), sel(loo.g, shear="g2"), occ),
+        npatch=shear.total(occ),
+    )
+    cuts = sums.cuts
+    if sums.has_half:  # rows (half, cut), halves in the order of LABELS
+        rows = {"half": len(HALVES), "cut": len(cuts)}
+        index = pd.MultiIndex.from_tuples([(h, c) for h in HALVES for c in cuts], names=list(rows))
+    else:
+        rows = {"cut": len(cuts)}
+        index = pd.Index(cuts, name="cut")
+    # set_dims: a column without a half (npatch) is the same for both halves
+    data = {
+        k: (v if v.dims == tuple(rows) else v.set_dims(rows)).data.ravel() for k, v in cols.items()
+    }
+    return pd.DataFrame(data, index)
+
+
+def jackknife_cov(samples: np.ndarray) -> np.ndarray:
+    """Jackknife covariance ``(K-1)/K sum_k (x_k - xbar)(x_k - xbar)^T`` of ``[K, p]``.
+
+    The array form of :func:`mcalflow.stats.shear.jackknife_covariance`; NaN for K < 2.
+    """
+    samples = np.asarray(samples, dtype=np.float64)
+    x = xr.Variable(("sample", "row"), samples)
+    y = xr.Variable(("sample", "col"), samples)
+    return jackknife_covariance(x, y, dim="sample").transpose("row", "col").values
+
+
+def format_table(table: pd.DataFrame, columns=None) -> str:
+    """Printable string of an estimate (or m/c) table, in scientific notation."""
+    cols = list(table.columns) if columns is None else list(columns)
+
+    def fmt(x):
+        if isinstance(x, int | np.integer):
+            return f"{x:d}"
+        return f"{x: .4e}"
+
+    return table[cols].to_string(formatters={c: fmt for c in cols})
+
+
+# --- the same on numpy arrays with positional axes ------------------------------------
 
 
 @dataclass(frozen=True)
@@ -48,17 +149,26 @@ def sum_arrays(sums) -> dict[str, np.ndarray]:
 
 
 def leave_one_out(arr: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Total over patches ``[half, ...]`` and leave-one-out sums ``[half, patch, ...]``."""
-    tot = arr.sum(axis=1)
-    return tot, tot[:, None] - arr
+    """Total over patches ``[half, ...]`` and leave-one-out sums ``[half, patch, ...]``.
+
+    The array form of :func:`mcalflow.stats.shear.leave_one_out` (axis 1 is ``patch``).
+    """
+    arr = np.asarray(arr)
+    dims = ("half", "patch", *(f"axis{k}" for k in range(2, arr.ndim)))
+    total, loo = shear.leave_one_out({"x": xr.Variable(dims, arr)})
+    return total["x"].transpose(*dims[:1], *dims[2:]).values, loo["x"].transpose(*dims).values
 
 
 def shear_from_sums(n, e_sel, n_resp, e_resp, step: float, correct_selection: bool = True):
     """Mean shape, responses and shear from sums with a trailing ``type`` (and comp) axis.
 
+    The array form of :func:`mcalflow.stats.shear.shear_stats`.
+
     Parameters
     ----------
     n, n_resp : ndarray [..., type]
+        Types in the order of :data:`mcalflow.config.TYPES`; the same leading dims for
+        all four arrays.
     e_sel, e_resp : ndarray [..., type, comp]
     step : float
         Metacal step; Delta gamma = 2 step.
@@ -69,133 +179,17 @@ def shear_from_sums(n, e_sel, n_resp, e_resp, step: float, correct_selection: bo
     -------
     Shear
     """
-    dg = 2.0 * step
-    with np.errstate(divide="ignore", invalid="ignore"):
-        mean_sel = e_sel / n[..., None]
-        mean_resp = e_resp / n_resp[..., None]
-    e = mean_sel[..., _IDX["noshear"], :]
-    # [..., i, j]: column j from the j-th pair of types
-    R = np.stack(
-        [(mean_resp[..., _IDX[p], :] - mean_resp[..., _IDX[m], :]) / dg for p, m in _PAIRS], -1
+    lead = tuple(f"axis{k}" for k in range(np.ndim(n) - 1))
+    sums = {
+        "n": xr.Variable((*lead, "type"), n),
+        "e_sel": xr.Variable((*lead, "type", "comp"), e_sel),
+        "n_resp": xr.Variable((*lead, "type"), n_resp),
+        "e_resp": xr.Variable((*lead, "type", "comp"), e_resp),
+    }
+    s = shear.shear_stats(sums, step, correct_selection)
+    return Shear(
+        e=s.e.transpose(*lead, "comp").values,
+        R=s.R.transpose(*lead, "comp", "shear").values,
+        RS=s.RS.transpose(*lead, "comp", "shear").values,
+        g=s.g.transpose(*lead, "shear").values,
     )
-    RS = np.stack(
-        [(mean_sel[..., _IDX[p], :] - mean_sel[..., _IDX[m], :]) / dg for p, m in _PAIRS], -1
-    )
-    A = R + RS if correct_selection else R
-    return Shear(e=e, R=R, RS=RS, g=solve2(A, e))
-
-
-def solve2(A: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Solve stacked 2x2 systems ``A x = b`` explicitly (NaN-safe, no LinAlgError)."""
-    a11, a12, a21, a22 = A[..., 0, 0], A[..., 0, 1], A[..., 1, 0], A[..., 1, 1]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        det = a11 * a22 - a12 * a21
-        x1 = (a22 * b[..., 0] - a12 * b[..., 1]) / det
-        x2 = (a11 * b[..., 1] - a21 * b[..., 0]) / det
-    return np.stack([x1, x2], -1)
-
-
-def jackknife_cov(samples: np.ndarray) -> np.ndarray:
-    """Jackknife covariance ``(K-1)/K sum_k (x_k - xbar)(x_k - xbar)^T`` of ``[K, p]``."""
-    samples = np.asarray(samples, dtype=np.float64)
-    k = samples.shape[0]
-    if k < 2:
-        return np.full((samples.shape[1], samples.shape[1]), np.nan)
-    d = samples - samples.mean(axis=0)
-    return (k - 1) / k * d.T @ d
-
-
-def occupied_patches(arrays: dict[str, np.ndarray]) -> np.ndarray:
-    """``[patch, cut]`` mask of patches holding objects (noshear type, any half)."""
-    return arrays["nobj"][..., _IDX["noshear"]].sum(axis=0) > 0
-
-
-def _shear_parts(arrays, step, correct_selection):
-    parts = {}
-    for v in ("n", "e_sel", "n_resp", "e_resp"):
-        parts[v] = leave_one_out(arrays[v])
-    total = shear_from_sums(
-        *(parts[v][0] for v in ("n", "e_sel", "n_resp", "e_resp")), step, correct_selection
-    )
-    loo = shear_from_sums(
-        *(parts[v][1] for v in ("n", "e_sel", "n_resp", "e_resp")), step, correct_selection
-    )
-    return total, loo
-
-
-def estimate(sums, correct_selection: bool = True) -> pd.DataFrame:
-    """Per-cut (and per-half) shear estimate with jackknife covariance.
-
-    Parameters
-    ----------
-    sums : ShearSums
-    correct_selection : bool
-        Include the selection response ``R_S``; False omits it (and its columns).
-
-    Returns
-    -------
-    pandas.DataFrame
-        Indexed by ``cut`` (``(half, cut)`` for paired sums), columns ``N`` (objects),
-        ``sum_w``, ``n_eff``, ``sigma_e``, ``e1, e2``, ``R11, R12, R21, R22``,
-        ``RS11 .. RS22`` (if corrected), ``g1, g2``, ``g1_err, g2_err``, ``cov_g12``,
-        ``npatch`` (occupied patches used by the jackknife).
-    """
-    arr = sum_arrays(sums)
-    total, loo = _shear_parts(arr, sums.step, correct_selection)
-    occ = occupied_patches(arr)
-    halves = list(sums.dataset["half"].values) if sums.has_half else [None]
-    ns = _IDX["noshear"]
-    rows, index = [], []
-    for h, half in enumerate(halves):
-        for c, cut in enumerate(sums.cuts):
-            n = arr["n"][h, :, c, ns].sum()
-            w2 = arr["w2"][h, :, c, ns].sum()
-            ee = arr["ee_sel"][h, :, c, ns].sum(axis=0)
-            e = total.e[h, c]
-            with np.errstate(divide="ignore", invalid="ignore"):
-                var_e = ee / n - e**2
-                row = {
-                    "N": int(arr["nobj"][h, :, c, ns].sum()),
-                    "sum_w": n,
-                    "n_eff": n**2 / w2,
-                    "sigma_e": float(np.sqrt(var_e.mean())),
-                    "e1": e[0],
-                    "e2": e[1],
-                }
-            for i in range(2):
-                for j in range(2):
-                    row[f"R{i + 1}{j + 1}"] = total.R[h, c, i, j]
-            if correct_selection:
-                for i in range(2):
-                    for j in range(2):
-                        row[f"RS{i + 1}{j + 1}"] = total.RS[h, c, i, j]
-            cov = jackknife_cov(loo.g[h, occ[:, c], c])
-            row.update(
-                g1=total.g[h, c, 0],
-                g2=total.g[h, c, 1],
-                g1_err=np.sqrt(cov[0, 0]),
-                g2_err=np.sqrt(cov[1, 1]),
-                cov_g12=cov[0, 1],
-                npatch=int(occ[:, c].sum()),
-            )
-            rows.append(row)
-            index.append(cut if half is None else (str(half), cut))
-    names = ["cut"] if halves == [None] else ["half", "cut"]
-    idx = (
-        pd.Index(index, name="cut")
-        if halves == [None]
-        else pd.MultiIndex.from_tuples(index, names=names)
-    )
-    return pd.DataFrame(rows, index=idx)
-
-
-def format_table(table: pd.DataFrame, columns=None) -> str:
-    """Printable string of an estimate (or m/c) table, in scientific notation."""
-    cols = list(table.columns) if columns is None else list(columns)
-
-    def fmt(x):
-        if isinstance(x, int | np.integer):
-            return f"{x:d}"
-        return f"{x: .4e}"
-
-    return table[cols].to_string(formatters={c: fmt for c in cols})

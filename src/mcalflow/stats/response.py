@@ -16,13 +16,19 @@ import numpy as np
 import pandas as pd
 import xarray as xr
 
-from mcalflow.stats.estimate import (
-    jackknife_cov,
+from mcalflow.stats.shear import (
+    jackknife_covariance,
+    jackknife_shear,
     leave_one_out,
-    occupied_patches,
-    shear_from_sums,
-    sum_arrays,
+    occupied,
+    sel,
+    total,
+    variables,
 )
+from mcalflow.stats.sums import ShearSums
+
+#: the sums behind response-weighted means (see :mod:`mcalflow.stats.sums`)
+ASSOC_VARS = ("assoc_rwx", "assoc_rw", "assoc_wx", "assoc_w")
 
 
 @dataclass(frozen=True)
@@ -50,15 +56,6 @@ class TwoPointResponse:
     npatch: int
 
 
-def _total_response(arrays, step, correct_selection):
-    parts = [leave_one_out(arrays[v]) for v in ("n", "e_sel", "n_resp", "e_resp")]
-    tot = shear_from_sums(*(p[0] for p in parts), step, correct_selection)
-    loo = shear_from_sums(*(p[1] for p in parts), step, correct_selection)
-    r_tot = tot.R + tot.RS if correct_selection else tot.R
-    r_loo = loo.R + loo.RS if correct_selection else loo.R
-    return r_tot[0], r_loo[0]  # drop the (length-1) half axis
-
-
 def two_point_response(
     a, b=None, cut_a: str | None = None, cut_b: str | None = None, correct_selection=True
 ) -> TwoPointResponse:
@@ -81,21 +78,30 @@ def two_point_response(
         raise ValueError("two_point_response needs unpaired sums (no 'half' dim)")
     cut_a = a.cuts[0] if cut_a is None else cut_a
     cut_b = (cut_a if b is a else b.cuts[0]) if cut_b is None else cut_b
-    sa, sb = a.sel_cut(cut_a), b.sel_cut(cut_b)
-    # jackknife both samples over the same patches: align on the union
-    da, db = xr.align(sa.dataset, sb.dataset, join="outer", fill_value=0, exclude=["cut"])
-    arr_a, arr_b = sum_arrays(type(a)(da)), sum_arrays(type(b)(db))
-    ra, ra_loo = _total_response(arr_a, a.step, correct_selection)
-    rb, rb_loo = _total_response(arr_b, b.step, correct_selection)
-    ra, rb, ra_loo, rb_loo = ra[0], rb[0], ra_loo[:, 0], rb_loo[:, 0]
-    occ = occupied_patches(arr_a)[:, 0] | occupied_patches(arr_b)[:, 0]
+    # one cut each (dropped: the two may differ), both over the same patches (the union)
+    sa, sb = a.sel_cut(cut_a).dataset, b.sel_cut(cut_b).dataset
+    da, db = xr.align(sa, sb, join="outer", fill_value=0, exclude=["cut"])
+    sa, sb = ShearSums(da), ShearSums(db)
 
-    def scalar(r1, r2):
-        return 0.25 * (r1[..., 0, 0] + r1[..., 1, 1]) * (r2[..., 0, 0] + r2[..., 1, 1])
+    def mean_response(sums: ShearSums) -> tuple[xr.Variable, xr.Variable]:
+        """<R> of the one cut, and without each patch."""
+        tot, loo = jackknife_shear(sums, correct_selection)
+        return tot.response.isel(cut=0), loo.response.isel(cut=0)
 
-    rr = np.outer(np.diag(ra), np.diag(rb))
-    var = jackknife_cov(scalar(ra_loo, rb_loo)[occ][:, None])[0, 0]
-    return TwoPointResponse(ra, rb, rr, float(scalar(ra, rb)), float(np.sqrt(var)), int(occ.sum()))
+    (ra, ra_loo), (rb, rb_loo) = mean_response(sa), mean_response(sb)
+    occ = (occupied(sa) | occupied(sb)).isel(cut=0)
+
+    def trace(r: xr.Variable) -> xr.Variable:
+        return sel(r, comp="e1", shear="g1") + sel(r, comp="e2", shear="g2")
+
+    def scalar(r1: xr.Variable, r2: xr.Variable) -> xr.Variable:
+        return 0.25 * trace(r1) * trace(r2)
+
+    rr_scalar = float(scalar(ra, rb).values)
+    err = float(np.sqrt(jackknife_covariance(scalar(ra_loo, rb_loo), occupied=occ).values))
+    ra, rb = (r.transpose("comp", "shear").values for r in (ra, rb))
+    rr = np.outer(np.diag(ra), np.diag(rb))  # RR[i, j] = R_a[i, i] R_b[j, j]
+    return TwoPointResponse(ra, rb, rr, rr_scalar, err, int(occ.data.sum()))
 
 
 def response_weighted_mean(sums, column: str | None = None) -> pd.DataFrame:
@@ -122,29 +128,17 @@ def response_weighted_mean(sums, column: str | None = None) -> pd.DataFrame:
     column = sums.assoc[0] if column is None else column
     if column not in sums.assoc:
         raise ValueError(f"unknown associated column {column!r}; have {sums.assoc}")
-    ia = sums.assoc.index(column)
-    arr = sum_arrays(sums)
-    occ = occupied_patches(arr)
-    loo = {
-        v: leave_one_out(arr[v][..., ia]) for v in ("assoc_rwx", "assoc_rw", "assoc_wx", "assoc_w")
-    }
-
-    def ratio(num, den, which):
-        with np.errstate(divide="ignore", invalid="ignore"):
-            return loo[num][which][0] / loo[den][which][0]
-
-    rows = []
-    for c in range(len(sums.cuts)):
-        row = {}
+    tot, loo = leave_one_out(variables(sums.dataset.sel(assoc=column), ASSOC_VARS))
+    occ = occupied(sums)
+    cols = {}
+    with np.errstate(divide="ignore", invalid="ignore"):
         for name, num, den in (
             ("mean", "assoc_rwx", "assoc_rw"),
             ("mean_w", "assoc_wx", "assoc_w"),
-            ("Rbar", "assoc_rw", "assoc_w"),
         ):
-            row[name] = ratio(num, den, 0)[c]
-            samples = ratio(num, den, 1)[occ[:, c], c]
-            row[f"{name}_err"] = float(np.sqrt(jackknife_cov(samples[:, None])[0, 0]))
-        row["npatch"] = int(occ[:, c].sum())
-        rows.append(row)
-    cols = ["mean", "mean_err", "mean_w", "mean_w_err", "Rbar", "npatch"]
-    return pd.DataFrame(rows, index=pd.Index(sums.cuts, name="cut"))[cols]
+            cols[name] = (tot[num] / tot[den]).values
+            var = jackknife_covariance(loo[num] / loo[den], occupied=occ)
+            cols[f"{name}_err"] = np.sqrt(var.values)
+        cols["Rbar"] = (tot["assoc_rw"] / tot["assoc_w"]).values
+    cols["npatch"] = total(occ).values
+    return pd.DataFrame(cols, index=pd.Index(sums.cuts, name="cut"))
