@@ -136,6 +136,20 @@ def test_summarize_new_cut_without_remeasuring(meds_path, tmp_path):
     os.remove(list_parts(tmp_path / "run" / "catalog")[0])
     with pytest.raises(RuntimeError, match="parts are complete"):
         summarize_catalog(str(tmp_path / "run"), CUTS)
+    # a missing part file is found from the names, before any part is read
+    import mcalflow.pipeline.run as run_module
+
+    def no_reading(*args, **kwargs):
+        raise AssertionError("parts were read")
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(run_module, "compute", no_reading)
+        with pytest.raises(RuntimeError, match="--partial"):
+            summarize_catalog(str(tmp_path / "run"), CUTS)
+    # --partial sums the parts that are there: all objects but those of the removed part
+    part, _ = summarize_catalog(str(tmp_path / "run"), CUTS, partial=True)
+    n_part = part.dataset["nobj"].sel(type="noshear", cut=CUTS[1]).sum().item()
+    assert 0 < n_part < n_old
 
 
 def test_bad_inputs_fail_before_work(meds_path, tmp_path):

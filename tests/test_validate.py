@@ -13,7 +13,7 @@ import pytest
 
 from mcalflow.config import MetacalConfig
 from mcalflow.sims.config import SimConfig
-from mcalflow.testing import assert_tables_equal
+from mcalflow.testing import assert_sums_equal, assert_tables_equal
 
 #: what the written and streamed runs share: 8 galaxies x 4 members, parts of 5 (the
 #: second part of every member is a partial one), stars and bad pixels on
@@ -132,6 +132,21 @@ def test_streamed_run_resumes_by_parts_and_refuses_a_changed_simulation(tmp_path
     assert shear == (0.02, 0.0) and resummed.has_half
     np.testing.assert_array_equal(resummed.dataset["nobj"].values,
                                   sums_after.dataset["nobj"].sel(cut=["flags == 0"]).values)
+
+    # a run in progress: --partial sums the ranges every member has, and only those
+    import shutil
+
+    from mcalflow.pipeline.run import complete_prefix
+
+    shutil.copytree(tmp_path / "v", tmp_path / "prefix")
+    os.remove(tmp_path / "v" / "catalog" / "minus-0000000003.parquet")
+    assert complete_prefix(str(tmp_path / "v")) == 3
+    for name in ("plus-0000000003", "plus-0000000006", "minus-0000000003", "minus-0000000006"):
+        os.remove(tmp_path / "prefix" / "catalog" / f"{name}.parquet")
+    with dask.config.set(scheduler="synchronous"):
+        part, _ = summarize_catalog(str(tmp_path / "v"), ["all"], partial=True)
+        ref, _ = summarize_catalog(str(tmp_path / "prefix"), ["all"], partial=True)
+    assert_sums_equal(part, ref)  # plus-3 and plus-6 (without their minus) left out
 
     from dataclasses import replace
 

@@ -47,6 +47,9 @@ def register(sub) -> None:
     s.add_argument("--cut", action="append", dest="cuts",
                    help="a cut (repeatable); the cuts saved in DIR/cuts.json are added")
     s.add_argument("--npatch", type=int)
+    s.add_argument("--partial", action="store_true",
+                   help="summarise the complete parts of a run still in progress (or "
+                        "stopped); the count of parts is printed")
     add_cluster_arguments(s)
     s.set_defaults(func=_summarize)
 
@@ -164,7 +167,7 @@ def _duration(seconds: float) -> str:
 def _summarize(args: argparse.Namespace) -> int:
     from mcalflow.pipeline.cluster import cluster_options, dask_client
     from mcalflow.pipeline.report import format_summary
-    from mcalflow.pipeline.run import summarize_catalog
+    from mcalflow.pipeline.run import complete_prefix, part_files, summarize_catalog
     from mcalflow.pipeline.saved_cuts import CUTS_JSON, load_saved_cuts
     from mcalflow.pipeline.spec import load_run
     from mcalflow.stats.cuts import check_cuts
@@ -185,7 +188,7 @@ def _summarize(args: argparse.Namespace) -> int:
         with dask_client(**options, quiet=True) as client:
             t0 = time.perf_counter()
             sums, shear = summarize_catalog(args.out, args.cuts, npatch=args.npatch,
-                                            client=client)
+                                            client=client, partial=args.partial)
             seconds = time.perf_counter() - t0
     except USER_ERRORS as err:
         print(f"mcalflow summarize: error: {err}", file=sys.stderr)
@@ -193,6 +196,13 @@ def _summarize(args: argparse.Namespace) -> int:
     if saved:
         print(f"saved cuts ({args.out}/{CUTS_JSON}): " + "; ".join(saved))
     print(format_summary(sums, shear))
+    if args.partial:
+        present, total = part_files(args.out)
+        paired = "" if shear is None else (f"; paired: objects 0..{complete_prefix(args.out)} "
+                                           "of every member")
+        print(f"summarized the complete parts of {args.out} ({present} of {total} part "
+              f"files present{paired}) in {seconds:.1f} s")
+        return 0
     print(f"summarized {n_rows} objects of {args.out} in {seconds:.1f} s "
           f"({n_rows / max(seconds, 1e-9):.0f} objects/s)")
     return 0

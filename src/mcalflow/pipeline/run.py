@@ -8,10 +8,12 @@ parts already there), ``sums.nc`` (the reduced ShearSums), ``summary.json``,
 
 from __future__ import annotations
 
+import os
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 from mcalflow.errors import RunIncompleteError
+from mcalflow.io.catalog import PART_SUFFIX
 from mcalflow.pipeline.graph import SumsSpec, build_graph, compute, plan_tasks
 from mcalflow.pipeline.live import compute_live
 from mcalflow.pipeline.lock import run_lock
@@ -96,13 +98,28 @@ def _run_locked(spec: RunSpec, plan: RunPlan, client, progress: bool) -> RunResu
 
 
 def summarize_catalog(out: str, cuts, npatch: int | None = None, client=None,
-                      progress: bool = False) -> tuple[ShearSums, tuple | None]:
+                      progress: bool = False, partial: bool = False
+                      ) -> tuple[ShearSums, tuple | None]:
     """ShearSums for new cuts from a run's catalog, without re-measuring.
 
     A reduction over the Parquet parts where the graph runs (``client``, or the default
     scheduler): each task reads the columns the cuts need from its parts and sums them;
     the driver only adds sums. Each part's half comes from the input it was measured
     from.
+
+    Parameters
+    ----------
+    out : str
+        Run directory.
+    cuts : sequence of str
+    npatch : int, optional
+        Jackknife patches (default the run's).
+    client : distributed.Client, optional
+    progress : bool
+    partial : bool
+        Sum the complete parts of a run still in progress (or stopped) instead of
+        refusing it. For a paired design, only the objects before :func:`complete_prefix`
+        (the first range some member lacks), so that every galaxy counts in both halves.
 
     Returns
     -------
@@ -111,19 +128,64 @@ def summarize_catalog(out: str, cuts, npatch: int | None = None, client=None,
 
     Raises
     ------
-    RuntimeError
-        When some parts are missing or incomplete.
+    RunIncompleteError
+        When some parts are missing or incomplete (unless ``partial``); a part file that
+        does not exist is found before any part is read.
     """
     run = load_run(out)
     check_cuts(list(cuts))
     layout = run_layout(out, run)
-    tasks = plan_tasks(run_inputs(run), layout.batch_size)
+    inputs = run_inputs(run)
+    if not partial:
+        present, total = part_files(out)
+        if present < total:
+            raise RunIncompleteError(_incomplete(out, present, total))
+    elif run.get("halves"):
+        # a paired design: the members of a range are summed together or not at all (a
+        # member without its partners adds its shape noise unpaired to one half)
+        stop = complete_prefix(out)
+        inputs = [replace(inp, n=min(inp.n, stop)) for inp in inputs]
+    tasks = plan_tasks(inputs, layout.batch_size)
     spec = SumsSpec(cuts=tuple(cuts), npatch=npatch or run["npatch"], step=run["config"]["step"])
     totals = compute(build_graph(tasks, layout, None, spec), client, progress)
     counts = totals.report.count_parts()
-    if counts["missing_parts"]:
-        total = counts["parts"] + counts["missing_parts"]
-        raise RunIncompleteError(f"{out}: only {counts['parts']} of {total} parts are complete; "
-                           "re-run `mcalflow run` to finish before summarising")
+    if counts["missing_parts"] and not partial:
+        raise RunIncompleteError(_incomplete(out, counts["parts"],
+                                             counts["parts"] + counts["missing_parts"]))
     shear = tuple(run["shear"]) if run.get("shear") else None
     return totals.sums, shear
+
+
+def part_files(out: str) -> tuple[int, int]:
+    """``(part files present, parts planned)`` of a run directory, from file names and
+    run.json only (a present part may still be stale or corrupt: reading tells)."""
+    run = load_run(out)
+    layout = run_layout(out, run)
+    total = sum(-(-inp.n // layout.batch_size) for inp in run_inputs(run))
+    try:
+        with os.scandir(layout.catalog_dir) as it:
+            present = sum(1 for e in it if e.name.endswith(PART_SUFFIX))
+    except FileNotFoundError:
+        present = 0
+    return present, total
+
+
+def complete_prefix(out: str) -> int:
+    """Objects ``0 .. k`` for which every input of a run has its part files: ``k`` is the
+    start of the first range some input lacks (O(parts) file checks, no reading)."""
+    run = load_run(out)
+    layout = run_layout(out, run)
+    stop = None
+    for inp in run_inputs(run):
+        start = 0
+        for part in layout.parts(inp):
+            if not os.path.exists(part.path):
+                break
+            start = part.stop
+        stop = start if stop is None else min(stop, start)
+    return stop or 0
+
+
+def _incomplete(out: str, complete: int, total: int) -> str:
+    return (f"{out}: only {complete} of {total} parts are complete; re-run `mcalflow run` "
+            "(or `mcalflow validate`) to finish, or summarise what is there with --partial")
