@@ -89,6 +89,7 @@ from mcalflow.metacal.fixnoise import fixnoise_fields  # noqa: E402
 from mcalflow.metacal.kernels import Kernels  # noqa: E402
 from mcalflow.metacal.missing import replace_masked  # noqa: E402
 from mcalflow.metacal.wcs import galsim_wcs  # noqa: E402
+from mcalflow.registry import KERNELS  # noqa: E402
 from mcalflow.stamps import StampBatch, pixel_jacobian  # noqa: E402
 
 SCALE = 0.263
@@ -327,9 +328,7 @@ def engine_stages(image: np.ndarray, batch: StampBatch, kern: Kernels, cfg: Meta
         ef.sfft = _ClockedFFT(spent)
         try:
             t0 = time.process_time()
-            ef.metacal_fourier(image, batch.psf, batch.jacobian, batch.row0, batch.col0,
-                               batch.psf_row0, batch.psf_col0, kern, cfg.types, cfg.step,
-                               noise)
+            ef.metacal_fourier(batch.with_arrays(image=image), kern, cfg, noise)
             total = time.process_time() - t0
         finally:
             for name, fn in originals.items():
@@ -358,9 +357,8 @@ def steps(batch: StampBatch, cfg: MetacalConfig,
     out["mask fill"] = t
     t, noise = timed(fixnoise_fields, batch.weight, batch.ids, cfg.seed, batch.noise, repeat=3)
     out["noise field"] = t
-    t, _ = timed(lambda: ef.metacal_fourier(image, batch.psf, batch.jacobian, batch.row0,
-                                            batch.col0, batch.psf_row0, batch.psf_col0, kern,
-                                            cfg.types, cfg.step, noise), repeat=repeat)
+    filled = batch.with_arrays(image=image)
+    t, _ = timed(lambda: ef.metacal_fourier(filled, kern, cfg, noise), repeat=repeat)
     out["engine"] = t  # best of 3 (the first call of a process pays the page faults of its
     # output stack: ~0.2 ms/object on a VM)
     stages = engine_stages(image, batch, kern, cfg, noise, repeat=repeat)
@@ -637,9 +635,7 @@ def _engine_only(b: StampBatch, cfg: MetacalConfig) -> float:
     kern = make_kernels(cfg.kernel, b.psf, b.jacobian, b.psf_row0, b.psf_col0, cfg.step,
                         psf_mom=psf_mom)
     noise = fixnoise_fields(b.weight, b.ids, cfg.seed, b.noise)
-    t, _ = timed(lambda: ef.metacal_fourier(b.image, b.psf, b.jacobian, b.row0, b.col0,
-                                            b.psf_row0, b.psf_col0, kern, cfg.types,
-                                            cfg.step, noise))
+    t, _ = timed(lambda: ef.metacal_fourier(b, kern, cfg, noise))
     return t
 
 
@@ -653,7 +649,7 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--n-peer", type=int, default=20,
                     help="objects per round for ngmix (AnaCal takes the whole row)")
     ap.add_argument("--rounds", type=int, default=5, help="interleaved rounds (best kept)")
-    ap.add_argument("--kernel", default="fitgauss")
+    ap.add_argument("--kernel", default="fitgauss", choices=KERNELS.names)
     ap.add_argument("--jac-jitter", type=float, default=3e-4,
                     help="per-object relative Jacobian jitter of the realistic rows")
     ap.add_argument("--peer", action="append", default=[], choices=("ngmix", "anacal"),

@@ -170,9 +170,9 @@ def test_per_object_failure_never_raises():
     image[2, 5, 5] = np.inf
     psf = batch.psf.copy()
     psf[1] = 0.0  # a PSF with no transform to divide by
-    out, ok = metacal_fourier(image, psf, batch.jacobian, batch.row0, batch.col0,
-                              batch.psf_row0, batch.psf_col0, mcal.kernels,
-                              ("noshear", "1p"), 0.01, batch.noise)
+    out, ok = metacal_fourier(batch.with_arrays(image=image, psf=psf), mcal.kernels,
+                              MetacalConfig(engine="fourier", types=("noshear", "1p")),
+                              batch.noise)
     np.testing.assert_array_equal(ok, [True, False, False, True])
     assert np.all(out[:, ~ok] == 0)
     np.testing.assert_allclose(out[:, ok], mcal.images[:2, ok], rtol=0, atol=1e-12)

@@ -8,6 +8,7 @@ import pyarrow as pa
 from mcalflow import flags as F
 from mcalflow.config import TYPES, MetacalConfig
 from mcalflow.measure.dispatch import run_estimator
+from mcalflow.measure.result import as_dict, new_result
 from mcalflow.metacal import MetacalImages, get_metacal
 from mcalflow.schema import catalog_schema, column_name
 from mcalflow.stamps import StampBatch
@@ -87,7 +88,5 @@ def build_table(batch: StampBatch, mcal: MetacalImages, config: MetacalConfig) -
 
 
 def _empty(n: int) -> dict[str, np.ndarray]:
-    res = {k: np.full(n, np.nan) for k in ("e1", "e2", "T", "flux", "s2n", "row", "col",
-                                            "Irr", "Irc", "Icc")}
-    res["flags"] = np.zeros(n, dtype=np.int64)
-    return res
+    """An estimator result of ``n`` objects not measured (yet): flags 0, NaN values."""
+    return as_dict(new_result(n))

@@ -5,11 +5,11 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, fields
 
 from mcalflow.errors import McalflowValueError
+from mcalflow.registry import ENGINES, ESTIMATORS, KERNELS
+
+__all__ = ["MetacalConfig", "TYPES", "TYPE_SHEARS", "KERNELS", "ESTIMATORS", "ENGINES"]
 
 TYPES = ("noshear", "1p", "1m", "2p", "2m")
-KERNELS = ("fitgauss", "symmetrize", "gauss")
-ESTIMATORS = ("am", "wmom", "gauss")
-ENGINES = ("galsim", "fourier")
 
 #: the shear (g1, g2) applied for each metacal type, in units of ``step``
 TYPE_SHEARS = {
@@ -28,9 +28,11 @@ class MetacalConfig:
     Parameters
     ----------
     kernel : {"fitgauss", "symmetrize", "gauss"}
-        Reconvolution kernel (DESIGN.md section 1.1).
+        Reconvolution kernel (DESIGN.md section 1.1), a name of
+        :data:`~mcalflow.registry.KERNELS`.
     estimator : {"am", "wmom", "gauss"}
-        Shape estimator run on every metacal image.
+        Shape estimator run on every metacal image, a name of
+        :data:`~mcalflow.registry.ESTIMATORS`.
     step : float
         Shear step; the types are sheared by +/- step, so Delta gamma = 2 step.
     fixnoise : bool
@@ -38,7 +40,7 @@ class MetacalConfig:
     seed : int
         Run seed; fixnoise noise is drawn from (seed, object id).
     engine : {"galsim", "fourier"}
-        Image-operation engine.
+        Image-operation engine, a name of :data:`~mcalflow.registry.ENGINES`.
     types : tuple of str
         Metacal types to produce; the catalog always has all five columns groups,
         types not requested are filled with NO_ATTEMPT.
@@ -62,9 +64,9 @@ class MetacalConfig:
     wmom_fwhm: float = 1.2
 
     def __post_init__(self):
-        _check("kernel", self.kernel, KERNELS)
-        _check("estimator", self.estimator, ESTIMATORS)
-        _check("engine", self.engine, ENGINES)
+        KERNELS.check(self.kernel)
+        ESTIMATORS.check(self.estimator)
+        ENGINES.check(self.engine)
         object.__setattr__(self, "types", tuple(self.types))
         for t in self.types:
             _check("type", t, TYPES)

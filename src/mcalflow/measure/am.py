@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from mcalflow.measure.am_nb import admom_batch
-from mcalflow.measure.result import as_inputs, new_outputs, pack, per_object
+from mcalflow.measure.am_nb import AdmomConfig, admom_batch
+from mcalflow.measure.result import as_dict, as_inputs, new_result, per_object
 
 #: default starting size: a round Gaussian of sigma = 2 pixels, T = 2 sigma^2
 T_GUESS_PIXELS2 = 8.0
@@ -65,16 +65,16 @@ def admom(
         weight Gaussian as the model (:func:`mcalflow.measure.model.model_flux_s2n`).
         Float columns are NaN where flagged, except ``row, col`` (last centroid).
     """
-    image, weight, jacobian, row0, col0 = as_inputs(image, weight, jacobian, row0, col0)
-    n = image.shape[0]
-    pix_area = np.abs(np.linalg.det(jacobian)) if n else np.zeros(0)
+    stamps = as_inputs(image, weight, jacobian, row0, col0)
+    n = stamps.image.shape[0]
+    pix_area = np.abs(np.linalg.det(stamps.jacobian)) if n else np.zeros(0)
     if T_guess is None:
         T_guess = T_GUESS_PIXELS2 * pix_area
     if max_shift is None:
         max_shift = MAX_SHIFT_PIXELS * np.sqrt(pix_area)
     T_guess = per_object(T_guess, n, "T_guess")
     max_shift = per_object(max_shift, n, "max_shift")
-    flags, values = new_outputs(n)
-    admom_batch(image, weight, jacobian, row0, col0, T_guess, int(maxiter), float(tol),
-                max_shift, bool(accelerate), flags, values)
-    return pack(flags, values)
+    res = new_result(n)
+    admom_batch(stamps, T_guess, max_shift,
+                AdmomConfig(int(maxiter), float(tol), bool(accelerate)), res)
+    return as_dict(res)

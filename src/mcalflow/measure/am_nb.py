@@ -10,6 +10,7 @@ general the fixed point is the adaptive-moment size of the object).
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import numpy as np
 from numba import njit
@@ -23,18 +24,6 @@ from mcalflow.measure.model_nb import (
     pixel_metric,
     row_range,
     world_to_pixel,
-)
-from mcalflow.measure.result import (
-    I_COL,
-    I_E1,
-    I_E2,
-    I_FLUX,
-    I_ICC,
-    I_IRC,
-    I_IRR,
-    I_ROW,
-    I_S2N,
-    I_T,
 )
 
 # |e| this close to 1 means a degenerate (line-like) weight: flag LOW_DET
@@ -172,14 +161,37 @@ def _ellipse_sums(image, weight, jac, rc, cc, Q00, Q01, Q11):
     return S, Su, Sv, Suu, Suv, Svv
 
 
+class AdmomConfig(NamedTuple):
+    """Iteration controls of adaptive moments (see :func:`mcalflow.measure.am.admom`).
+
+    Attributes
+    ----------
+    maxiter : int
+        Iteration limit (MAXIT beyond).
+    tol : float
+        Convergence tolerance on e1, e2, dT / T and the centroid step over sqrt(T).
+    accelerate : bool
+        Start with the Newton-like step (falls back to ``M <- 2 Cw`` when it stops
+        contracting).
+    """
+
+    maxiter: int
+    tol: float
+    accelerate: bool
+
+
 @njit(cache=True, nogil=True)
-def admom_one(
-    image, weight, jac, row0, col0, T_guess, maxiter, tol, max_shift, accelerate, res
-):
-    """Adaptive moments of one object; fills ``res`` (VALUE_KEYS order), returns flags."""
+def admom_one(image, weight, jac, row0, col0, T_guess, max_shift, conf, res):
+    """Adaptive moments of one object from centre ``(row0, col0)`` and weight size
+    ``T_guess`` (arcsec^2), the centroid held within ``max_shift`` (arcsec) of it.
+
+    Fills the record ``res`` (:data:`~mcalflow.measure.result.RESULT_DTYPE`) and
+    returns its flags; ``conf`` is an :class:`AdmomConfig`.
+    """
+    maxiter, tol, accelerate = conf
     ny, nx = image.shape
-    res[I_ROW] = row0
-    res[I_COL] = col0
+    res.row = row0
+    res.col = col0
     has_good = False
     for r in range(ny):
         for c in range(nx):
@@ -255,12 +267,12 @@ def admom_one(
         Muu, Muv, Mvv = nMuu, nMuv, nMvv
         uc += step_u
         vc += step_v
-        res[I_ROW] = row0 + world_to_pixel(jac, uc, vc)[0]
-        res[I_COL] = col0 + world_to_pixel(jac, uc, vc)[1]
+        res.row = row0 + world_to_pixel(jac, uc, vc)[0]
+        res.col = col0 + world_to_pixel(jac, uc, vc)[1]
         if (
             uc * uc + vc * vc > max_shift * max_shift
-            or not (-0.5 <= res[I_ROW] <= ny - 0.5)
-            or not (-0.5 <= res[I_COL] <= nx - 0.5)
+            or not (-0.5 <= res.row <= ny - 0.5)
+            or not (-0.5 <= res.col <= nx - 0.5)
         ):
             flag = F.CEN_SHIFT
             break
@@ -277,26 +289,24 @@ def admom_one(
 
     if flag == 0:
         T = Muu + Mvv
-        res[I_T] = T
-        res[I_E1] = (Muu - Mvv) / T
-        res[I_E2] = 2.0 * Muv / T
-        res[I_IRR] = Mvv
-        res[I_IRC] = Muv
-        res[I_ICC] = Muu
-        flux, s2n = flux_s2n_one(image, weight, jac, res[I_ROW], res[I_COL], Muu, Muv, Mvv)
-        res[I_FLUX] = flux
-        res[I_S2N] = s2n
+        res.T = T
+        res.e1 = (Muu - Mvv) / T
+        res.e2 = 2.0 * Muv / T
+        res.Irr = Mvv
+        res.Irc = Muv
+        res.Icc = Muu
+        flux, s2n = flux_s2n_one(image, weight, jac, res.row, res.col, Muu, Muv, Mvv)
+        res.flux = flux
+        res.s2n = s2n
     return finalize(flag, res, F.FIT_FAILED)
 
 
 @njit(cache=True, nogil=True)
-def admom_batch(
-    image, weight, jac, row0, col0, T_guess, maxiter, tol, max_shift, accelerate, flags, out
-):
-    """Run :func:`admom_one` on every object of a batch (outputs filled in place)."""
+def admom_batch(stamps, T_guess, max_shift, conf, res):
+    """Run :func:`admom_one` on every object of ``stamps`` (a
+    :class:`~mcalflow.measure.result.Stamps`) with its ``T_guess[i]`` and
+    ``max_shift[i]`` (N,); fills the records ``res`` (N,) in place."""
+    image, weight, jac, row0, col0 = stamps
     for i in range(image.shape[0]):
-        flags[i] = admom_one(
-            image[i], weight[i], jac[i], row0[i], col0[i], T_guess[i], maxiter, tol,
-            max_shift[i], accelerate, out[i],
-        )
-
+        admom_one(image[i], weight[i], jac[i], row0[i], col0[i], T_guess[i], max_shift[i],
+                  conf, res[i])

@@ -1,10 +1,21 @@
-"""One call to run any estimator on a stack of images."""
+"""One call to run any estimator on a stack of images, by its registry name.
+
+The estimators of :data:`mcalflow.registry.ESTIMATORS` are the functions below, with one
+signature: ``(image, weight, jacobian, row0, col0, kernel_moments, wmom_fwhm)`` (see
+:func:`run_estimator`), each calling its public estimator with what it uses.
+"""
 
 from __future__ import annotations
 
 import numpy as np
 
-from mcalflow.errors import McalflowValueError
+from mcalflow.measure.am import admom
+from mcalflow.measure.gauss import fit_gauss
+from mcalflow.measure.wmom import wmom
+from mcalflow.registry import ESTIMATORS
+
+#: ``(Irr, Irc, Icc)`` of the kernels' Gaussian fits, each (N,)
+Moments = tuple[np.ndarray, np.ndarray, np.ndarray]
 
 
 def run_estimator(
@@ -14,7 +25,7 @@ def run_estimator(
     jacobian: np.ndarray,
     row0: np.ndarray,
     col0: np.ndarray,
-    kernel_moments: tuple[np.ndarray, np.ndarray, np.ndarray],
+    kernel_moments: Moments,
     wmom_fwhm: float = 1.2,
 ) -> dict[str, np.ndarray]:
     """Measure shapes with estimator ``name``.
@@ -22,6 +33,7 @@ def run_estimator(
     Parameters
     ----------
     name : {"am", "wmom", "gauss"}
+        A name of :data:`mcalflow.registry.ESTIMATORS`.
     image, weight : ndarray (N, ny, nx)
     jacobian : ndarray (N, 2, 2)
     row0, col0 : ndarray (N,)
@@ -35,14 +47,35 @@ def run_estimator(
     Returns
     -------
     dict of ndarray
-        ``flags, e1, e2, T, flux, s2n, row, col, Irr, Irc, Icc``.
-    """
-    from mcalflow.measure import admom, fit_gauss, wmom
+        ``flags, e1, e2, T, flux, s2n, row, col, Irr, Irc, Icc``
+        (:data:`~mcalflow.measure.result.RESULT_KEYS`).
 
-    if name == "am":
-        return admom(image, weight, jacobian, row0, col0)
-    if name == "wmom":
-        return wmom(image, weight, jacobian, row0, col0, fwhm=wmom_fwhm)
-    if name == "gauss":
-        return fit_gauss(image, weight, jacobian, row0, col0, *kernel_moments)
-    raise McalflowValueError("unknown estimator", name, ["am", "wmom", "gauss"])
+    Raises
+    ------
+    McalflowValueError
+        For a name that is not registered.
+    """
+    estimator = ESTIMATORS.load(name)
+    return estimator(image, weight, jacobian, row0, col0, kernel_moments, wmom_fwhm)
+
+
+def measure_am(image: np.ndarray, weight: np.ndarray, jacobian: np.ndarray,
+               row0: np.ndarray, col0: np.ndarray, kernel_moments: Moments,
+               wmom_fwhm: float) -> dict[str, np.ndarray]:
+    """``am``: :func:`~mcalflow.measure.am.admom` with its defaults."""
+    return admom(image, weight, jacobian, row0, col0)
+
+
+def measure_wmom(image: np.ndarray, weight: np.ndarray, jacobian: np.ndarray,
+                 row0: np.ndarray, col0: np.ndarray, kernel_moments: Moments,
+                 wmom_fwhm: float) -> dict[str, np.ndarray]:
+    """``wmom``: :func:`~mcalflow.measure.wmom.wmom` of FWHM ``wmom_fwhm``."""
+    return wmom(image, weight, jacobian, row0, col0, fwhm=wmom_fwhm)
+
+
+def measure_gauss(image: np.ndarray, weight: np.ndarray, jacobian: np.ndarray,
+                  row0: np.ndarray, col0: np.ndarray, kernel_moments: Moments,
+                  wmom_fwhm: float) -> dict[str, np.ndarray]:
+    """``gauss``: :func:`~mcalflow.measure.gauss.fit_gauss` convolved with the kernel's
+    Gaussian ``kernel_moments = (Irr, Irc, Icc)``."""
+    return fit_gauss(image, weight, jacobian, row0, col0, *kernel_moments)

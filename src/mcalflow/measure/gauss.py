@@ -4,8 +4,14 @@ from __future__ import annotations
 
 import numpy as np
 
-from mcalflow.measure.gauss_nb import SIGMA_G, T_FLOOR_FRAC, gauss_batch
-from mcalflow.measure.result import as_inputs, new_outputs, pack, per_object
+from mcalflow.measure.gauss_nb import (
+    SIGMA_G,
+    T_FLOOR_FRAC,
+    GaussConfig,
+    KernelMoments,
+    gauss_batch,
+)
+from mcalflow.measure.result import as_dict, as_inputs, new_result, per_object
 
 __all__ = ["fit_gauss", "SIGMA_G", "T_FLOOR_FRAC"]
 
@@ -61,17 +67,16 @@ def fit_gauss(
         size and covariance; ``flux`` and ``s2n`` come from the convolved model.
         Flags: NO_GOOD_PIXELS, FIT_FAILED, MAXIT, NONPOS_SIZE (T <= 0), NONPOS_FLUX.
     """
-    image, weight, jacobian, row0, col0 = as_inputs(image, weight, jacobian, row0, col0)
-    n = image.shape[0]
-    kIrr = per_object(kernel_Irr, n, "kernel_Irr")
-    kIrc = per_object(kernel_Irc, n, "kernel_Irc")
-    kIcc = per_object(kernel_Icc, n, "kernel_Icc")
+    stamps = as_inputs(image, weight, jacobian, row0, col0)
+    n = stamps.image.shape[0]
+    kernel = KernelMoments(per_object(kernel_Irr, n, "kernel_Irr"),
+                           per_object(kernel_Irc, n, "kernel_Irc"),
+                           per_object(kernel_Icc, n, "kernel_Icc"))
     if guess is None:
         guess = np.full((n, 6), np.nan)
     guess = np.ascontiguousarray(guess, dtype=np.float64)
     if guess.shape != (n, 6):
         raise ValueError(f"guess must be (N, 6), got {guess.shape}")
-    flags, values = new_outputs(n)
-    gauss_batch(image, weight, jacobian, row0, col0, kIcc, kIrc, kIrr, guess, int(maxiter),
-                float(tol), flags, values)
-    return pack(flags, values)
+    res = new_result(n)
+    gauss_batch(stamps, kernel, guess, GaussConfig(int(maxiter), float(tol)), res)
+    return as_dict(res)

@@ -17,12 +17,13 @@ where T_k is the kernel T (or the adaptive-moment T when there is no kernel).
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import numpy as np
-from numba import njit
+from numba import literal_unroll, njit
 
 from mcalflow import flags as F
-from mcalflow.measure.am_nb import admom_one
+from mcalflow.measure.am_nb import AdmomConfig, admom_one
 from mcalflow.measure.model_nb import (
     any_good,
     col_range,
@@ -32,18 +33,7 @@ from mcalflow.measure.model_nb import (
     row_range,
     world_to_pixel,
 )
-from mcalflow.measure.result import (
-    I_COL,
-    I_E1,
-    I_E2,
-    I_FLUX,
-    I_ICC,
-    I_IRC,
-    I_IRR,
-    I_ROW,
-    I_S2N,
-    I_T,
-)
+from mcalflow.measure.result import RESULT_DTYPE, VALUE_KEYS
 
 SIGMA_G = 0.5
 T_FLOOR_FRAC = 0.1
@@ -339,30 +329,32 @@ def _initial(image, weight, jac, row0, col0, Ku, Kuv, Kv, p):
     """Starting point from adaptive moments (galaxy cov = am cov - kernel, clipped)."""
     detj = abs(jac[0, 0] * jac[1, 1] - jac[0, 1] * jac[1, 0])
     Tk = Ku + Kv
-    am = np.full(10, np.nan)
-    aflag = admom_one(image, weight, jac, row0, col0, Tk + 8.0 * detj, 200, 1e-6,
-                      5.0 * math.sqrt(detj), True, am)
+    am = np.empty(1, RESULT_DTYPE)[0]
+    for key in literal_unroll(VALUE_KEYS):
+        am[key] = np.nan
+    aflag = admom_one(image, weight, jac, row0, col0, Tk + 8.0 * detj, 5.0 * math.sqrt(detj),
+                      AdmomConfig(200, 1e-6, True), am)
     p[:] = 0.0
     if aflag != 0:
         p[4] = Tk if Tk > 0.0 else 8.0 * detj
         return 0.0
-    dr = am[I_ROW] - row0
-    dc = am[I_COL] - col0
+    dr = am.row - row0
+    dc = am.col - col0
     p[0] = jac[0, 0] * dr + jac[0, 1] * dc
     p[1] = jac[1, 0] * dr + jac[1, 1] * dc
-    Cuu = am[I_ICC] - Ku
-    Cuv = am[I_IRC] - Kuv
-    Cvv = am[I_IRR] - Kv
+    Cuu = am.Icc - Ku
+    Cuv = am.Irc - Kuv
+    Cvv = am.Irr - Kv
     T = Cuu + Cvv
-    T_am = am[I_T]
+    T_am = am.T
     if T > 0.0 and Cuu * Cvv - Cuv * Cuv > 0.0:
         e1 = (Cuu - Cvv) / T
         e2 = 2.0 * Cuv / T
     else:
         # object not larger than the kernel in some direction: keep the am shape
         T = max(T, 0.1 * (Tk if Tk > 0.0 else T_am))
-        e1 = am[I_E1]
-        e2 = am[I_E2]
+        e1 = am.e1
+        e2 = am.e2
     emag = math.sqrt(e1 * e1 + e2 * e2)
     if emag > 0.0:
         gmag = min(emag / (1.0 + math.sqrt(max(1.0 - emag * emag, 0.0))), 0.9)
@@ -372,11 +364,46 @@ def _initial(image, weight, jac, row0, col0, Ku, Kuv, Kv, p):
     return T_am
 
 
+class KernelMoments(NamedTuple):
+    """World covariance of the per-object Gaussian kernel (arcsec^2), each (N,).
+
+    Attributes
+    ----------
+    Irr, Irc, Icc : float64 (N,)
+        ``<v v>``, ``<u v>``, ``<u u>`` (zeros: an unconvolved Gaussian).
+    """
+
+    Irr: np.ndarray
+    Irc: np.ndarray
+    Icc: np.ndarray
+
+
+class GaussConfig(NamedTuple):
+    """Iteration controls of the Gaussian fit (see :func:`mcalflow.measure.gauss.fit_gauss`).
+
+    Attributes
+    ----------
+    maxiter : int
+        Maximum Levenberg-Marquardt iterations (MAXIT beyond).
+    tol : float
+        Convergence tolerance on the parameter steps.
+    """
+
+    maxiter: int
+    tol: float
+
+
 @njit(cache=True, nogil=True)
-def gauss_one(image, weight, jac, row0, col0, Ku, Kuv, Kv, guess, maxiter, tol, res):
-    """Fit one object; fills ``res`` (VALUE_KEYS order) and returns the flags."""
-    res[I_ROW] = row0
-    res[I_COL] = col0
+def gauss_one(image, weight, jac, row0, col0, Ku, Kuv, Kv, guess, conf, res):
+    """Fit one object with kernel covariance ``(Ku, Kuv, Kv) = (Icc, Irc, Irr)``.
+
+    ``guess`` is ``(row, col, g1, g2, T, flux)`` (a NaN row: start from adaptive
+    moments) and ``conf`` a :class:`GaussConfig`. Fills the record ``res``
+    (:data:`~mcalflow.measure.result.RESULT_DTYPE`) and returns its flags.
+    """
+    maxiter, tol = conf
+    res.row = row0
+    res.col = col0
     if not any_good(weight):
         return finalize(F.NO_GOOD_PIXELS, res, F.FIT_FAILED)
     if not (Ku >= 0.0 and Kv >= 0.0 and Ku * Kv - Kuv * Kuv >= 0.0):
@@ -468,8 +495,8 @@ def gauss_one(image, weight, jac, row0, col0, Ku, Kuv, Kv, guess, maxiter, tol, 
             break
 
     dr, dc = world_to_pixel(jac, p[0], p[1])
-    res[I_ROW] = row0 + dr
-    res[I_COL] = col0 + dc
+    res.row = row0 + dr
+    res.col = col0 + dc
     if flag == 0:
         if not p[4] > 0.0:
             flag = F.NONPOS_SIZE
@@ -477,22 +504,25 @@ def gauss_one(image, weight, jac, row0, col0, Ku, Kuv, Kv, guess, maxiter, tol, 
             flag |= F.NONPOS_FLUX
     if flag == 0:
         Cuu, Cuv, Cvv = _cov(p[2], p[3], p[4], d)
-        res[I_E1] = p[2]
-        res[I_E2] = p[3]
-        res[I_T] = p[4]
-        res[I_IRR] = Cvv
-        res[I_IRC] = Cuv
-        res[I_ICC] = Cuu
-        flux, s2n = flux_s2n_one(image, weight, jac, res[I_ROW], res[I_COL],
+        res.e1 = p[2]
+        res.e2 = p[3]
+        res.T = p[4]
+        res.Irr = Cvv
+        res.Irc = Cuv
+        res.Icc = Cuu
+        flux, s2n = flux_s2n_one(image, weight, jac, res.row, res.col,
                                  Cuu + Ku, Cuv + Kuv, Cvv + Kv)
-        res[I_FLUX] = flux
-        res[I_S2N] = s2n
+        res.flux = flux
+        res.s2n = s2n
     return finalize(flag, res, F.FIT_FAILED)
 
 
 @njit(cache=True, nogil=True)
-def gauss_batch(image, weight, jac, row0, col0, Ku, Kuv, Kv, guess, maxiter, tol, flags, out):
-    """Run :func:`gauss_one` on every object (outputs filled in place)."""
+def gauss_batch(stamps, kernel, guess, conf, res):
+    """Run :func:`gauss_one` on every object of ``stamps`` (a
+    :class:`~mcalflow.measure.result.Stamps`) with its :class:`KernelMoments` and
+    ``guess[i]`` (N, 6); fills the records ``res`` (N,) in place."""
+    image, weight, jac, row0, col0 = stamps
     for i in range(image.shape[0]):
-        flags[i] = gauss_one(image[i], weight[i], jac[i], row0[i], col0[i], Ku[i], Kuv[i],
-                             Kv[i], guess[i], maxiter, tol, out[i])
+        gauss_one(image[i], weight[i], jac[i], row0[i], col0[i], kernel.Icc[i], kernel.Irc[i],
+                  kernel.Irr[i], guess[i], conf, res[i])

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from mcalflow.measure.model_nb import flux_s2n_batch, render_batch
-from mcalflow.measure.result import as_inputs, per_object
+from mcalflow.measure.result import as_inputs, new_result, per_object
 
 
 def render_gauss(
@@ -48,11 +48,12 @@ def render_gauss(
     jac = np.ascontiguousarray(np.broadcast_to(jac, (n, 2, 2)) if jac.shape == (2, 2) else jac)
     if jac.shape != (n, 2, 2):
         raise ValueError(f"jacobian must be (N, 2, 2), got {jac.shape}")
-    args = [per_object(a, n, name) for a, name in
-            ((row, "row"), (col, "col"), (Irr, "Irr"), (Irc, "Irc"), (Icc, "Icc"),
-             (flux, "flux"))]
+    models = new_result(n)
+    for a, name in ((row, "row"), (col, "col"), (Irr, "Irr"), (Irc, "Irc"), (Icc, "Icc"),
+                    (flux, "flux")):
+        models[name] = per_object(a, n, name)
     out = np.zeros((n, ny, nx))
-    render_batch(out, jac, *args)
+    render_batch(out, jac, models)
     return out
 
 
@@ -87,10 +88,12 @@ def model_flux_s2n(
     flux, s2n : ndarray (N,)
         NaN for invalid models.
     """
-    image, weight, jacobian, row, col = as_inputs(image, weight, jacobian, row, col)
-    n = image.shape[0]
-    Irr, Irc, Icc = (per_object(a, n, k) for a, k in ((Irr, "Irr"), (Irc, "Irc"), (Icc, "Icc")))
-    flux = np.full(n, np.nan)
-    s2n = np.full(n, np.nan)
-    flux_s2n_batch(image, weight, jacobian, row, col, Irr, Irc, Icc, flux, s2n)
-    return flux, s2n
+    stamps = as_inputs(image, weight, jacobian, row, col)
+    n = stamps.image.shape[0]
+    models = new_result(n)
+    models["row"] = stamps.row0
+    models["col"] = stamps.col0
+    for a, name in ((Irr, "Irr"), (Irc, "Irc"), (Icc, "Icc")):
+        models[name] = per_object(a, n, name)
+    flux_s2n_batch(stamps.image, stamps.weight, stamps.jacobian, models)
+    return np.ascontiguousarray(models["flux"]), np.ascontiguousarray(models["s2n"])

@@ -13,7 +13,9 @@ from __future__ import annotations
 
 import math
 
-from numba import njit
+from numba import literal_unroll, njit
+
+from mcalflow.measure.result import BLANKED_KEYS, VALUE_KEYS
 
 CHI2_MAX = 60.0
 
@@ -147,36 +149,38 @@ def any_good(weight):
 
 @njit(cache=True, nogil=True)
 def finalize(flag, res, fail_bit):
-    """Blank a flagged result and make sure an unflagged one is finite.
+    """Blank a flagged result and make sure an unflagged one is finite; store the flags.
 
-    ``res`` holds the VALUE_KEYS columns; row and col (5, 6) are kept even when
-    flagged so callers know where the estimator ended. A non-finite unflagged result
-    (e.g. from NaN pixels) gets ``fail_bit``.
+    ``res`` is a record of :data:`~mcalflow.measure.result.RESULT_DTYPE`; ``row`` and
+    ``col`` are kept even when flagged so callers know where the estimator ended. A
+    non-finite unflagged result (e.g. from NaN pixels) gets ``fail_bit``. Sets
+    ``res.flags`` and returns it.
     """
     if flag == 0:
-        for i in range(res.shape[0]):
-            if not math.isfinite(res[i]):
+        for key in literal_unroll(VALUE_KEYS):
+            if not math.isfinite(res[key]):
                 flag = fail_bit
-                break
     if flag != 0:
-        for i in range(res.shape[0]):
-            if i != 5 and i != 6:
-                res[i] = math.nan
+        for key in literal_unroll(BLANKED_KEYS):
+            res[key] = math.nan
+    res.flags = flag
     return flag
 
 
 @njit(cache=True, nogil=True)
-def render_batch(out, jac, row, col, Irr, Irc, Icc, flux):
-    """Render Gaussian ``i`` into ``out[i]`` for every object (:func:`render_one`)."""
+def render_batch(out, jac, models):
+    """Render Gaussian ``models[i]`` (``row, col, Irr, Irc, Icc, flux``) into ``out[i]``
+    for every object (:func:`render_one`)."""
     for i in range(out.shape[0]):
-        render_one(out[i], jac[i], row[i], col[i], Icc[i], Irc[i], Irr[i], flux[i])
+        m = models[i]
+        render_one(out[i], jac[i], m.row, m.col, m.Icc, m.Irc, m.Irr, m.flux)
 
 
 @njit(cache=True, nogil=True)
-def flux_s2n_batch(image, weight, jac, row, col, Irr, Irc, Icc, flux, s2n):
-    """Flux and S/N of every object's Gaussian model (:func:`flux_s2n_one`) into
-    ``flux`` and ``s2n``."""
+def flux_s2n_batch(image, weight, jac, models):
+    """Flux and S/N of every object's Gaussian model ``models[i]`` (``row, col, Irr, Irc,
+    Icc``; :func:`flux_s2n_one`) into its ``flux`` and ``s2n``."""
     for i in range(image.shape[0]):
-        flux[i], s2n[i] = flux_s2n_one(
-            image[i], weight[i], jac[i], row[i], col[i], Icc[i], Irc[i], Irr[i]
-        )
+        m = models[i]
+        m.flux, m.s2n = flux_s2n_one(image[i], weight[i], jac[i], m.row, m.col, m.Icc, m.Irc,
+                                     m.Irr)

@@ -1,18 +1,67 @@
-"""The result dict every estimator returns, and input normalisation shared by them."""
+"""The estimator result, defined once, and the input normalisation shared by estimators.
+
+Every estimator's numba kernel fills one record of :data:`RESULT_DTYPE` per object, by
+field name (``res.e1 = ...``); the Python wrappers return the columns as a dict of
+contiguous arrays (:func:`as_dict`) with the keys :data:`RESULT_KEYS`. The inputs of
+every kernel are one :class:`Stamps`.
+"""
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import numpy as np
 
-#: float columns of an estimator result, in the order the numba kernels fill them
-VALUE_KEYS = ("e1", "e2", "T", "flux", "s2n", "row", "col", "Irr", "Irc", "Icc")
-RESULT_KEYS = ("flags",) + VALUE_KEYS
-# column indices used inside the kernels
-I_E1, I_E2, I_T, I_FLUX, I_S2N, I_ROW, I_COL, I_IRR, I_IRC, I_ICC = range(len(VALUE_KEYS))
+#: one object's estimator result: ``flags`` (bits of :mod:`mcalflow.flags`), ``e1, e2``
+#: (the estimator's ellipticity), ``T`` (arcsec^2), ``flux`` (image units), ``s2n``,
+#: the final centre ``row, col`` (zero-based pixels) and the world covariance ``Irr =
+#: <v v>, Irc = <u v>, Icc = <u u>`` (arcsec^2)
+RESULT_DTYPE = np.dtype(
+    [("flags", np.int64)]
+    + [(k, np.float64) for k in ("e1", "e2", "T", "flux", "s2n", "row", "col", "Irr", "Irc",
+                                 "Icc")],
+    align=True,
+)
+RESULT_KEYS: tuple[str, ...] = RESULT_DTYPE.names
+#: the float fields (NaN where flagged, except ``row, col``: where the estimator ended)
+VALUE_KEYS: tuple[str, ...] = RESULT_KEYS[1:]
+#: the float fields a flagged result blanks
+BLANKED_KEYS: tuple[str, ...] = tuple(k for k in VALUE_KEYS if k not in ("row", "col"))
 
 
-def as_inputs(image, weight, jacobian, row0, col0):
+class Stamps(NamedTuple):
+    """The inputs of an estimator kernel: a batch of stamps (:func:`as_inputs`).
+
+    Attributes
+    ----------
+    image, weight : float64 (N, ny, nx)
+        Pixel values and inverse-variance weights (weight <= 0: ignored).
+    jacobian : float64 (N, 2, 2)
+        ``[[dudrow, dudcol], [dvdrow, dvdcol]]`` in arcsec/pixel.
+    row0, col0 : float64 (N,)
+        Starting (or fixed) centres in zero-based pixels.
+    """
+
+    image: np.ndarray
+    weight: np.ndarray
+    jacobian: np.ndarray
+    row0: np.ndarray
+    col0: np.ndarray
+
+
+def as_inputs(image, weight, jacobian, row0, col0) -> Stamps:
     """Contiguous float64 copies with the batched shapes checked.
+
+    Parameters
+    ----------
+    image, weight : array_like (N, ny, nx)
+    jacobian : array_like (N, 2, 2) or (2, 2)
+        A single Jacobian is broadcast to every object.
+    row0, col0 : array_like (N,) or scalar
+
+    Returns
+    -------
+    Stamps
 
     Raises
     ------
@@ -32,7 +81,8 @@ def as_inputs(image, weight, jacobian, row0, col0):
     if jacobian.shape != (n, 2, 2):
         raise ValueError(f"jacobian must be (N, 2, 2), got {jacobian.shape}")
     jacobian = np.ascontiguousarray(jacobian)
-    return image, weight, jacobian, per_object(row0, n, "row0"), per_object(col0, n, "col0")
+    return Stamps(image, weight, jacobian, per_object(row0, n, "row0"),
+                  per_object(col0, n, "col0"))
 
 
 def per_object(value, n: int, name: str) -> np.ndarray:
@@ -45,14 +95,14 @@ def per_object(value, n: int, name: str) -> np.ndarray:
     return np.ascontiguousarray(arr)
 
 
-def new_outputs(n: int) -> tuple[np.ndarray, np.ndarray]:
-    """Zeroed flags and NaN-filled value array for the kernels to fill."""
-    return np.zeros(n, dtype=np.int64), np.full((n, len(VALUE_KEYS)), np.nan)
+def new_result(n: int) -> np.ndarray:
+    """``n`` records of :data:`RESULT_DTYPE`: flags 0, every float NaN."""
+    res = np.zeros(n, dtype=RESULT_DTYPE)
+    for key in VALUE_KEYS:
+        res[key] = np.nan
+    return res
 
 
-def pack(flags: np.ndarray, values: np.ndarray) -> dict[str, np.ndarray]:
-    """The standard result dict from the kernel outputs."""
-    out = {"flags": flags}
-    for i, key in enumerate(VALUE_KEYS):
-        out[key] = np.ascontiguousarray(values[:, i])
-    return out
+def as_dict(res: np.ndarray) -> dict[str, np.ndarray]:
+    """The result dict of the estimators: ``{key: contiguous (N,) array}`` of ``res``."""
+    return {key: np.ascontiguousarray(res[key]) for key in RESULT_KEYS}

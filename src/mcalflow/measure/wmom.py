@@ -6,7 +6,7 @@ import math
 
 import numpy as np
 
-from mcalflow.measure.result import as_inputs, new_outputs, pack
+from mcalflow.measure.result import as_dict, as_inputs, new_result
 from mcalflow.measure.wmom_nb import wmom_batch
 
 FWHM_TO_SIGMA = 1.0 / (2.0 * math.sqrt(2.0 * math.log(2.0)))
@@ -46,8 +46,8 @@ def wmom(
     """
     if not fwhm > 0:
         raise ValueError(f"fwhm must be positive, got {fwhm!r}")
-    image, weight, jacobian, row0, col0 = as_inputs(image, weight, jacobian, row0, col0)
-    flags, values = new_outputs(image.shape[0])
+    stamps = as_inputs(image, weight, jacobian, row0, col0)
+    res = new_result(stamps.image.shape[0])
     sigma = fwhm * FWHM_TO_SIGMA
-    wmom_batch(image, weight, jacobian, row0, col0, sigma * sigma, flags, values)
-    return pack(flags, values)
+    wmom_batch(stamps, sigma * sigma, res)
+    return as_dict(res)

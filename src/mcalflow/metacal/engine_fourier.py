@@ -1,9 +1,10 @@
 """The batched Fourier engine: every metacal type from one transform per image.
 
-Same inputs, outputs and semantics as :func:`mcalflow.metacal.engine_galsim.metacal_galsim`
-(Lanczos-15 interpolated image and PSF, deconvolve, shear about the object centre in
-the sky frame, reconvolve, sample the pixel centres), computed for a whole batch with
-FFTs and a numba k-space gather instead of per-object GalSim profiles.
+The :class:`~mcalflow.metacal.engine.Engine` contract, with the semantics of
+:func:`mcalflow.metacal.engine_galsim.metacal_galsim` (Lanczos-15 interpolated image and
+PSF, deconvolve, shear about the object centre in the sky frame, reconvolve, sample the
+pixel centres), computed for a whole batch with FFTs and a numba k-space gather instead
+of per-object GalSim profiles.
 
 Method (pixel frame x = column, y = row; ``J`` maps pixels to sky, ``k_pix = J^T k_sky``)
 ------------------------------------------------------------------------------------------
@@ -74,10 +75,20 @@ from functools import lru_cache
 import numpy as np
 import scipy.fft as sfft
 
-from mcalflow.config import TYPE_SHEARS
-from mcalflow.metacal.engine_fourier_nb import KERNEL_WIDTH, POLY_TERMS, metacal_spectra
+from mcalflow.config import TYPE_SHEARS, MetacalConfig
+from mcalflow.metacal.engine_fourier_nb import (
+    KERNEL_WIDTH,
+    POLY_TERMS,
+    Drawing,
+    Geometry,
+    Grids,
+    PointSets,
+    metacal_spectra,
+)
 from mcalflow.metacal.fixnoise import NOISE_PSF_ROTATION_DEG
 from mcalflow.metacal.kernels import Kernels
+from mcalflow.metacal.tables import cached_table
+from mcalflow.stamps import StampBatch
 
 #: zero-padding factor of the forward transforms (NUFFT oversampling)
 PAD_FACTOR = 2.0
@@ -96,56 +107,31 @@ LANCZOS_N = 15
 
 
 def metacal_fourier(
-    image: np.ndarray,
-    psf: np.ndarray,
-    jacobian: np.ndarray,
-    row0: np.ndarray,
-    col0: np.ndarray,
-    psf_row0: np.ndarray,
-    psf_col0: np.ndarray,
+    batch: StampBatch,
     kernels: Kernels,
-    types: tuple[str, ...],
-    step: float,
+    config: MetacalConfig,
     noise: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Metacal images of a batch with batched FFTs.
+    """Metacal images of a batch with batched FFTs, in chunks of :data:`CHUNK` objects.
 
-    Parameters
-    ----------
-    image : ndarray (N, ny, nx)
-        Images with masked pixels already replaced.
-    psf : ndarray (N, py, px)
-        Unit-sum PSF images.
-    jacobian : ndarray (N, 2, 2)
-    row0, col0, psf_row0, psf_col0 : ndarray (N,)
-        Object and PSF centres; shears are applied about the object centre.
-    kernels : Kernels
-    types : tuple of str
-        Metacal types to make.
-    step : float
-        Shear step.
-    noise : ndarray (N, ny, nx), optional
-        fixnoise field; when given its (rotated) metacal image is added.
-
-    Returns
-    -------
-    images : ndarray (ntypes, N, ny, nx)
-    ok : ndarray (N,) bool
-        False where an object could not be processed (its images are zero).
+    The :class:`~mcalflow.metacal.engine.Engine` contract (parameters and returns are
+    documented there); ``ok`` is False where an object's input is not finite or a
+    deconvolution hit a zero PSF transform.
     """
-    image = np.asarray(image, dtype=np.float64)
+    image = np.asarray(batch.image, dtype=np.float64)
     n, ny, nx = image.shape
-    out = np.empty((len(types), n, ny, nx))  # every chunk writes its slice
+    out = np.empty((len(config.types), n, ny, nx))  # every chunk writes its slice
     ok = np.ones(n, dtype=bool)
     if n == 0:
         return out, ok
+    psf = np.asarray(batch.psf, dtype=np.float64)
+    jacobian = np.asarray(batch.jacobian, dtype=np.float64)
+    centres = [np.asarray(c) for c in (batch.row0, batch.col0, batch.psf_row0, batch.psf_col0)]
     for start in range(0, n, CHUNK):
         sl = slice(start, min(start + CHUNK, n))
-        sub = kernels.subset(np.arange(n)[sl])
-        o, k = _chunk(image[sl], np.asarray(psf, dtype=np.float64)[sl],
-                      np.asarray(jacobian, dtype=np.float64)[sl], np.asarray(row0)[sl],
-                      np.asarray(col0)[sl], np.asarray(psf_row0)[sl], np.asarray(psf_col0)[sl],
-                      sub, types, step, None if noise is None else np.asarray(noise)[sl])
+        o, k = _chunk(image[sl], psf[sl], jacobian[sl], *(c[sl] for c in centres),
+                      kernels.subset(np.arange(n)[sl]), config.types, config.step,
+                      None if noise is None else np.asarray(noise)[sl])
         out[:, sl] = o
         ok[sl] = k
     return out, ok
@@ -259,15 +245,20 @@ def _es_hat(x: np.ndarray, w: int, beta: float, npad: int) -> np.ndarray:
 
 
 def load_tables() -> None:
-    """Build the tables the engine makes once per process (GalSim's Lanczos transform,
-    which imports GalSim), so that a warm-up or a worker's start pays for them rather
-    than the first batch."""
+    """Load the tables the engine needs once per process (GalSim's Lanczos transform:
+    from the disk cache, else computed with GalSim), so that a warm-up or a worker's
+    start pays for them rather than the first batch."""
     _uhat_table()
 
 
 @lru_cache(maxsize=4)
 def _uhat_table(dk: float = 1e-4) -> np.ndarray:
-    """1-d transform of GalSim's Lanczos-15 interpolant (conserve_dc), tabulated in |k|."""
+    """1-d transform of GalSim's Lanczos-15 interpolant (conserve_dc), tabulated in |k|;
+    kept on disk (:mod:`mcalflow.metacal.tables`): GalSim is imported only to make it."""
+    return cached_table(f"lanczos{LANCZOS_N}-kval-dk{dk:g}", lambda: _lanczos_kval(dk))
+
+
+def _lanczos_kval(dk: float) -> np.ndarray:
     import galsim
 
     lz = galsim.Lanczos(LANCZOS_N)
@@ -345,6 +336,7 @@ def _kernel_maxk(kernels: Kernels, smax: np.ndarray) -> np.ndarray:
 
 # -------------------------------------------------------------------------------- chunk
 def _chunk(image, psf, jacobian, row0, col0, psf_row0, psf_col0, kernels, types, step, noise):
+    """The images and ``ok`` of one chunk (:func:`metacal_fourier`'s arrays, sliced)."""
     n, ny, nx = image.shape
     _, py, px = psf.shape
     w = KERNEL_WIDTH
@@ -441,11 +433,13 @@ def _chunk(image, psf, jacobian, row0, col0, psf_row0, psf_col0, kernels, types,
     bad = np.zeros(n, dtype=bool)
     img_set = np.full(len(types), -1, np.int64)  # the set making each type's image path
     img_set[img_out[img_out >= 0]] = np.flatnonzero(img_out >= 0)
-    metacal_spectra(img_half, img_half if noise_half is None else noise_half, psf_half,
-                    psf_index, npad, 2 * oy + 1, ox + oy + 1, noise is not None, fused,
-                    rot_int, img_set, oy, ox, dgrid, coeffs, set_mt, img_out, noise_out, rot_t,
-                    ph_img_x, ph_img_y, ph_n_x, ph_n_y, kern, jinv_t, maxk_psf**2, table, 1e-4,
-                    ~conformal, nout, half, NYQUIST_SUM, same_geometry, spec, bad)
+    metacal_spectra(
+        Grids(img_half, img_half if noise_half is None else noise_half, psf_half, psf_index,
+              noise is not None, oy, ox, 2 * oy + 1, ox + oy + 1, coeffs),
+        PointSets(set_mt, img_out, noise_out, img_set),
+        Geometry(half, same_geometry, jinv_t, maxk_psf**2, rot_t, fused, rot_int, ~conformal),
+        Drawing(kern, ph_img_x, ph_img_y, ph_n_x, ph_n_y, table, 1e-4, NYQUIST_SUM),
+        spec, bad)
     # inverse: ky pass on the half plane, keep the stamp's rows, then the real kx pass
     cols = sfft.ifft(spec, axis=2, workers=1, overwrite_x=True)[:, :, :ny]
     real = sfft.irfft(cols, n=nout, axis=3, workers=1)[..., :nx]

@@ -25,7 +25,7 @@ rounding (6e-8 of the largest spectrum value, where FMA contraction differs).
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, NamedTuple
 
 import numba as nb
 import numpy as np
@@ -325,13 +325,129 @@ _FAST = {"contract"}
 # error_model="numpy": no ZeroDivisionError branches (every divisor is tested first)
 
 
+class Grids(NamedTuple):
+    """What the gathers read: the forward transforms and the extended-grid layout.
+
+    Attributes
+    ----------
+    img, noise, psf : complex64 (N or P, Np, Np // 2 + 1)
+        Deapodised rfft2 half planes of the images, noise fields and distinct PSFs
+        (``noise`` is ``img`` again when there is no noise field); object ``i``'s PSF is
+        ``psf[psf_index[i]]``. Each object's channels are interleaved and periodically
+        extended by :func:`_extend` into one reused ``(ey_n, ex_n, NLANE)`` float32 grid
+        just before its gathers (it stays in cache). ``Np`` (the padded size) is
+        ``img.shape[1]``; the grid spacing is ``2 pi / Np`` (rad / pixel).
+    psf_index : int64 (N,)
+    has_noise : bool
+        Whether there is a noise field (else there is no noise path).
+    oy, ox : int
+        Extended indices of k = 0.
+    ey_n, ex_n : int
+        Extended grid shape: ``2 oy + 1`` rows, ``ox + oy + 1`` columns (given, not
+        derived from ``oy, ox`` in the kernel: derived, LLVM compiles the gathers ~2%
+        slower).
+    coeffs : float64 (POLY_TERMS, w)
+        Polynomial coefficients of the interpolation kernel (highest power first).
+    """
+
+    img: np.ndarray
+    noise: np.ndarray
+    psf: np.ndarray
+    psf_index: np.ndarray
+    has_noise: bool
+    oy: int
+    ox: int
+    ey_n: int
+    ex_n: int
+    coeffs: np.ndarray
+
+
+class PointSets(NamedTuple):
+    """Where the gathers read: the distinct sheared point sets ``q = M^T k``.
+
+    Attributes
+    ----------
+    mt : float64 (N, S, 2, 2)
+        Pixel-frame ``M^T`` of each object's point sets.
+    img_out, noise_out : int64 (S,)
+        Output type of the image path / noise path evaluated on each set (-1: none).
+    img_set : int64 (ntypes,)
+        The set whose image path makes each type.
+    """
+
+    mt: np.ndarray
+    img_out: np.ndarray
+    noise_out: np.ndarray
+    img_set: np.ndarray
+
+
+class Geometry(NamedTuple):
+    """Per-object geometry: drawn range, PSF maxk and the fixnoise rotation.
+
+    Attributes
+    ----------
+    half : int64 (N,)
+        Drawn k range of each object in output grid steps (``nout // 2`` unless its maxk
+        exceeds the Nyquist frequency); the drawn plane is wrapped onto the output grid
+        as GalSim does (k-space aliasing = exact sampling in real space).
+    same_geometry : bool (N,)
+        Object ``i`` has the Jacobian and ``half`` of object ``i - 1``.
+    jinv_t : float64 (N, 2, 2)
+        ``J^-T``: pixel-frame k to sky-frame k (for the PSF maxk cut).
+    maxk2 : float64 (N,)
+        Squared sky-frame maxk of the PSF; the deconvolution is zero beyond it.
+    rot_t : float64 (N, 2, 2)
+        Pixel-frame ``Q^T`` of the rotated PSF of the noise path: ``E(q) = B(Q^T q)``.
+    fused : bool (N,)
+        Whether object i's ``Q`` is a lattice rotation, ``rot_index[i]`` (integer, output
+        grid steps: the output point ``Q^T k``).
+    rot_index : int64 (N, 2, 2)
+    use_uhat : bool (N,)
+        Object i's rotated PSF is off the pixel lattice, so that the interpolant's
+        transform does not cancel in its noise path.
+    """
+
+    half: np.ndarray
+    same_geometry: np.ndarray
+    jinv_t: np.ndarray
+    maxk2: np.ndarray
+    rot_t: np.ndarray
+    fused: np.ndarray
+    rot_index: np.ndarray
+    use_uhat: np.ndarray
+
+
+class Drawing(NamedTuple):
+    """The factors of every drawn value and how it lands on the output grid.
+
+    Attributes
+    ----------
+    kern : complex128 (N, 2 H + 1, H + 1)
+        Reconvolution kernel on the drawn half plane, rows ky = -H..H grid steps, with
+        ``H = max(half)``; so are the phases.
+    ph_img_x, ph_img_y, ph_n_x, ph_n_y : complex128 (N, S, H + 1) / (N, S, 2 H + 1)
+        Separable phases (centring of image, PSF and output) of the two paths.
+    uhat_table : float64 (nk,)
+        Transform of the x interpolant, tabulated in ``|k|`` with spacing ``uhat_dk``
+        (for the off-lattice noise path, ``use_uhat``).
+    uhat_dk : float
+    nyq_sum : bool
+        Add the mirrored kx = -pi term to the Nyquist column (aliasing) instead of
+        leaving the half-plane value alone.
+    """
+
+    kern: np.ndarray
+    ph_img_x: np.ndarray
+    ph_img_y: np.ndarray
+    ph_n_x: np.ndarray
+    ph_n_y: np.ndarray
+    uhat_table: np.ndarray
+    uhat_dk: float
+    nyq_sum: bool
+
+
 @nb.njit(cache=True, fastmath=_FAST, error_model="numpy")
-def metacal_spectra(
-    img, noise, psf, psf_index, npad, ey_n, ex_n, has_noise, fused, rot_index, img_set,
-    oy, ox, dgrid, coeffs, set_mt, set_img_out, set_noise_out, rot_t,
-    ph_img_x, ph_img_y, ph_n_x, ph_n_y, kern, jinv_t, maxk2, uhat_table, uhat_dk, use_uhat,
-    nout, half, nyq_sum, same_geometry, out, bad,
-):
+def metacal_spectra(grids, sets, geometry, drawing, out, bad):
     """Metacal spectra of every object and type on the output half plane.
 
     Per object, first every set's points ``q = M^T k`` are gathered (image ``A``, noise
@@ -349,63 +465,34 @@ def metacal_spectra(
 
     Parameters
     ----------
-    img, noise, psf : complex64 (N or P, Np, Np // 2 + 1)
-        Deapodised rfft2 half planes of the images, noise fields and distinct PSFs;
-        object ``i``'s PSF is ``psf[psf_index[i]]``. Each object's channels are
-        interleaved and periodically extended by :func:`_extend` into one reused
-        ``(ey_n, ex_n, NLANE)`` float32 grid just before its gathers (it stays in cache).
-    npad : int
-        Size of the padded transforms.
-    ey_n, ex_n : int
-        Extended grid shape: ``2 oy + 1`` rows, ``ox + oy + 1`` columns.
-    has_noise : bool
-        Whether there is a noise field (else there is no noise path).
-    fused : bool (N,)
-        Whether object i's ``Q`` is a lattice rotation, ``rot_index[i]`` (integer, output
-        grid steps: the output point ``Q^T k``).
-    img_set : int (ntypes,)
-        The set whose image path makes each type.
-    oy, ox : int
-        Extended indices of k = 0.
-    dgrid : float
-        Grid spacing 2 pi / Np of the padded transforms (rad / pixel).
-    coeffs : float (deg, w)
-        Polynomial coefficients of the interpolation kernel (highest power first).
-    set_mt : float (N, S, 2, 2)
-        Pixel-frame ``M^T`` of each point set: the set is ``q = M^T k``.
-    set_img_out, set_noise_out : int (S,)
-        Output type of the image path / noise path evaluated on each set (-1: none).
-    rot_t : float (N, 2, 2)
-        Pixel-frame ``Q^T`` of the rotated PSF of the noise path: ``E(q) = B(Q^T q)``.
-    ph_img_x, ph_img_y, ph_n_x, ph_n_y : complex (N, S, nx_k) / (N, S, ny_k)
-        Separable phases (centring of image, PSF and output) of the two paths.
-    kern : complex (N, 2 H + 1, H + 1)
-        Reconvolution kernel on the drawn half plane, rows ky = -H..H grid steps, with
-        ``H = max(half)``; so are the phases.
-    jinv_t : float (N, 2, 2)
-        ``J^-T``: pixel-frame k to sky-frame k (for the PSF maxk cut).
-    maxk2 : float (N,)
-        Squared sky-frame maxk of the PSF; the deconvolution is zero beyond it.
-    uhat_table, uhat_dk, use_uhat :
-        x-interpolant transform; ``use_uhat[i]`` when object i's rotated PSF is off the
-        pixel lattice, so that the interpolant's transform does not cancel in its noise
-        path.
-    nout : int
-        Output FFT size.
-    half : int (N,)
-        Drawn k range of each object in output grid steps (``nout // 2`` unless its maxk
-        exceeds the Nyquist frequency); the drawn plane is wrapped onto the output grid
-        as GalSim does (k-space aliasing = exact sampling in real space).
-    nyq_sum : bool
-        Add the mirrored kx = -pi term to the Nyquist column (aliasing) instead of
-        leaving the half-plane value alone.
-    same_geometry : bool (N,)
-        Object ``i`` has the Jacobian and ``half`` of object ``i - 1``.
-    out : complex (ntypes, N, nout, nout // 2 + 1)
+    grids : Grids
+        The transforms gathered from and the grid layout.
+    sets : PointSets
+        The sheared point sets and the types they feed.
+    geometry : Geometry
+        Per-object drawn range, PSF maxk and fixnoise rotation.
+    drawing : Drawing
+        Kernel, phases, interpolant table and the Nyquist option.
+    out : complex64 (ntypes, N, nout, nout // 2 + 1)
         Accumulated spectra in FFT row order (rfft2 layout); must be zero on entry.
     bad : bool (N,)
         Set where a deconvolution hit a zero PSF transform.
     """
+    img, noise, psf, psf_index = grids.img, grids.noise, grids.psf, grids.psf_index
+    has_noise, oy, ox, coeffs = grids.has_noise, grids.oy, grids.ox, grids.coeffs
+    ey_n, ex_n = grids.ey_n, grids.ex_n
+    set_mt, set_img_out, set_noise_out, img_set = sets
+    half, same_geometry, jinv_t, maxk2 = (geometry.half, geometry.same_geometry,
+                                          geometry.jinv_t, geometry.maxk2)
+    rot_t, fused, rot_index, use_uhat = (geometry.rot_t, geometry.fused, geometry.rot_index,
+                                         geometry.use_uhat)
+    kern, ph_img_x, ph_img_y, ph_n_x, ph_n_y = (drawing.kern, drawing.ph_img_x,
+                                                drawing.ph_img_y, drawing.ph_n_x,
+                                                drawing.ph_n_y)
+    uhat_table, uhat_dk, nyq_sum = drawing.uhat_table, drawing.uhat_dk, drawing.nyq_sum
+    npad = img.shape[1]
+    nout = out.shape[2]
+    dgrid = 2.0 * np.pi / npad
     nsets = set_mt.shape[1]
     w = coeffs.shape[1]
     hmax = kern.shape[2] - 1

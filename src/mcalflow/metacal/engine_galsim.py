@@ -12,10 +12,11 @@ from __future__ import annotations
 import galsim
 import numpy as np
 
-from mcalflow.config import TYPE_SHEARS
+from mcalflow.config import TYPE_SHEARS, MetacalConfig
 from mcalflow.metacal.fixnoise import NOISE_PSF_ROTATION_DEG
 from mcalflow.metacal.kernels import X_INTERPOLANT, Kernels, galsim_kernel
 from mcalflow.metacal.wcs import center_offset, galsim_wcs
+from mcalflow.stamps import StampBatch
 
 #: kvalue_accuracy well below GalSim's 1e-5: on a non-axis-aligned WCS GalSim zeroes
 #: k values below it, a visible (~1e-3 sigma) cut in the reconvolved image
@@ -23,51 +24,26 @@ GSPARAMS = galsim.GSParams(maxk_threshold=1e-4, folding_threshold=1e-3, kvalue_a
 
 
 def metacal_galsim(
-    image: np.ndarray,
-    psf: np.ndarray,
-    jacobian: np.ndarray,
-    row0: np.ndarray,
-    col0: np.ndarray,
-    psf_row0: np.ndarray,
-    psf_col0: np.ndarray,
+    batch: StampBatch,
     kernels: Kernels,
-    types: tuple[str, ...],
-    step: float,
+    config: MetacalConfig,
     noise: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Metacal images of a batch with GalSim.
+    """Metacal images of a batch with GalSim, object by object.
 
-    Parameters
-    ----------
-    image : ndarray (N, ny, nx)
-        Images with masked pixels already replaced.
-    psf : ndarray (N, py, px)
-        Unit-sum PSF images.
-    jacobian : ndarray (N, 2, 2)
-    row0, col0, psf_row0, psf_col0 : ndarray (N,)
-        Object and PSF centres; shears are applied about the object centre.
-    kernels : Kernels
-    types : tuple of str
-        Metacal types to make.
-    step : float
-        Shear step.
-    noise : ndarray (N, ny, nx), optional
-        fixnoise field; when given its (rotated) metacal image is added.
-
-    Returns
-    -------
-    images : ndarray (ntypes, N, ny, nx)
-    ok : ndarray (N,) bool
-        False where GalSim raised for that object (its images are zero).
+    The :class:`~mcalflow.metacal.engine.Engine` contract (parameters and returns are
+    documented there); ``ok`` is False where GalSim raised for that object.
     """
+    image = batch.image
     n, ny, nx = image.shape
+    types, step = config.types, config.step
     out = np.zeros((len(types), n, ny, nx))
     ok = np.ones(n, dtype=bool)
     for i in range(n):
         try:
-            out[:, i] = _one(image[i], psf[i], jacobian[i], row0[i], col0[i], psf_row0[i],
-                             psf_col0[i], kernels, i, types, step,
-                             None if noise is None else noise[i])
+            out[:, i] = _one(image[i], batch.psf[i], batch.jacobian[i], batch.row0[i],
+                             batch.col0[i], batch.psf_row0[i], batch.psf_col0[i], kernels, i,
+                             types, step, None if noise is None else noise[i])
         except (galsim.GalSimError, ValueError, RuntimeError, ZeroDivisionError):
             ok[i] = False
     return out, ok

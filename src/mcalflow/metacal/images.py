@@ -2,8 +2,8 @@
 every requested type out (:func:`get_metacal`), with their weights and kernels.
 
 It fills masked pixels, makes the reconvolution kernels and the fixnoise fields, and
-hands the batch to an engine (:mod:`~mcalflow.metacal.engine_fourier`,
-:mod:`~mcalflow.metacal.engine_galsim`). It knows nothing of catalogs.
+hands the batch to the configured engine (:data:`mcalflow.registry.ENGINES`; the contract
+is :class:`~mcalflow.metacal.engine.Engine`). It knows nothing of catalogs.
 """
 
 from __future__ import annotations
@@ -14,10 +14,11 @@ import numpy as np
 
 from mcalflow import flags as F
 from mcalflow.config import MetacalConfig
-from mcalflow.errors import McalflowValueError
+from mcalflow.metacal.engine import Engine
 from mcalflow.metacal.fixnoise import fixnoise_fields
 from mcalflow.metacal.kernels import Kernels, make_kernels, psf_moments
 from mcalflow.metacal.missing import replace_masked
+from mcalflow.registry import ENGINES
 from mcalflow.stamps import StampBatch
 
 
@@ -55,18 +56,6 @@ class MetacalImages:
         return self.images[self.types.index(mtype)]
 
 
-def _engine(name: str):
-    if name == "galsim":
-        from mcalflow.metacal.engine_galsim import metacal_galsim
-
-        return metacal_galsim
-    if name == "fourier":
-        from mcalflow.metacal.engine_fourier import metacal_fourier
-
-        return metacal_fourier
-    raise McalflowValueError("unknown engine", name, ["galsim", "fourier"])
-
-
 def get_metacal(batch: StampBatch, config: MetacalConfig | None = None) -> MetacalImages:
     """Make the metacal images of a batch.
 
@@ -81,6 +70,7 @@ def get_metacal(batch: StampBatch, config: MetacalConfig | None = None) -> Metac
     MetacalImages
     """
     config = config or MetacalConfig()
+    engine: Engine = ENGINES.load(config.engine)
     flags = batch.input_flags.copy()
     psf_mom = psf_moments(batch.psf, batch.jacobian, batch.psf_row0, batch.psf_col0)
     flags[psf_mom["flags"] != 0] |= F.PSF_FAILURE
@@ -101,11 +91,11 @@ def get_metacal(batch: StampBatch, config: MetacalConfig | None = None) -> Metac
         noise = fixnoise_fields(batch.weight[todo], batch.ids[todo], config.seed,
                                 None if batch.noise is None else batch.noise[todo])
     if len(todo):
-        out, ok = _engine(config.engine)(
-            image[todo], batch.psf[todo], batch.jacobian[todo], batch.row0[todo],
-            batch.col0[todo], batch.psf_row0[todo], batch.psf_col0[todo],
-            kernels.subset(todo), config.types, config.step, noise,
-        )
+        # the engine sees the objects to process, with their filled images
+        filled = batch.with_arrays(image=image)
+        if len(todo) < len(batch):
+            filled = filled.subset(todo)
+        out, ok = engine(filled, kernels.subset(todo), config, noise)
         out[:, ~ok] = 0.0
         flags[todo[~ok]] |= F.METACAL_FAILURE
     if len(todo) and len(todo) == len(batch):

@@ -29,9 +29,9 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from mcalflow import flags as F
-from mcalflow.errors import McalflowValueError
 from mcalflow.measure import admom
 from mcalflow.metacal.wcs import center_offset, galsim_wcs
+from mcalflow.registry import KERNELS
 
 if TYPE_CHECKING:
     import galsim
@@ -100,6 +100,10 @@ def make_kernels(
 ) -> Kernels:
     """Build the reconvolution kernel of every object.
 
+    The kernel of ``kind`` is built by its entry of :data:`mcalflow.registry.KERNELS`
+    (:func:`fitgauss_kernel`, :func:`symmetrize_kernel`, :func:`gauss_kernel`), which
+    returns ``(sigma, image)``: a Gaussian sigma per object, or the kernel images.
+
     Parameters
     ----------
     kind : {"fitgauss", "symmetrize", "gauss"}
@@ -117,6 +121,7 @@ def make_kernels(
     -------
     Kernels
     """
+    build = KERNELS.load(kind)
     n = psf.shape[0]
     if psf_mom is None:
         psf_mom = psf_moments(psf, jacobian, psf_row0, psf_col0)
@@ -127,22 +132,7 @@ def make_kernels(
     with np.errstate(invalid="ignore", divide="ignore"):
         d = np.sqrt(lam_max / (T / 2.0))
     dilation = 1.0 + 2.0 * (d - 1.0)
-
-    image = None
-    if kind == "fitgauss":
-        sigma = np.sqrt(T * dilation**2 / 2.0) * grow
-    elif kind == "gauss":
-        sigma = np.array([_gauss_sigma(psf[i], jacobian[i]) for i in range(n)]) * grow
-    elif kind == "symmetrize":
-        sigma = np.full(n, np.nan)
-        size = _symmetrized_size(psf.shape[1:], MAX_DILATION * grow)
-        image = np.zeros((n, size, size))
-        for i in range(n):
-            if flags[i] == 0:
-                image[i] = _draw_symmetrized(psf[i], jacobian[i], psf_row0[i], psf_col0[i],
-                                             dilation[i] * grow, size)
-    else:
-        raise McalflowValueError("unknown kernel", kind, ["fitgauss", "symmetrize", "gauss"])
+    sigma, image = build(psf, jacobian, psf_row0, psf_col0, T, dilation, grow, flags)
 
     if image is None:
         bad = ~np.isfinite(sigma) | (sigma <= 0)
@@ -157,6 +147,42 @@ def make_kernels(
         Irr, Irc, Icc = mom["Irr"], mom["Irc"], mom["Icc"]
     return Kernels(kind=kind, sigma=sigma, image=image, Irr=Irr, Irc=Irc, Icc=Icc,
                    T=Irr + Icc, flags=flags)
+
+
+# The kernel builders of :data:`mcalflow.registry.KERNELS`: one contract,
+# ``build(psf, jacobian, psf_row0, psf_col0, T, dilation, grow, flags) -> (sigma, image)``
+# with the PSF stamps and centres of :func:`make_kernels`, the PSFs' adaptive-moment
+# ``T`` and ``dilation = 1 + 2(d - 1)`` (N,), the metacal growth ``grow = 1 + 2|step|`` and
+# the PSF flags so far (N,); ``sigma`` (N,) in arcsec (NaN for image kernels) and
+# ``image`` (N, ky, kx) or None for Gaussian kernels.
+def fitgauss_kernel(psf: np.ndarray, jacobian: np.ndarray, psf_row0: np.ndarray,
+                    psf_col0: np.ndarray, T: np.ndarray, dilation: np.ndarray, grow: float,
+                    flags: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+    """``fitgauss``: round Gaussian of ``T dilation^2``, grown by ``grow``."""
+    return np.sqrt(T * dilation**2 / 2.0) * grow, None
+
+
+def gauss_kernel(psf: np.ndarray, jacobian: np.ndarray, psf_row0: np.ndarray,
+                 psf_col0: np.ndarray, T: np.ndarray, dilation: np.ndarray, grow: float,
+                 flags: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+    """``gauss``: the round Gaussian below the PSF's transform, grown by ``grow``."""
+    n = psf.shape[0]
+    return np.array([_gauss_sigma(psf[i], jacobian[i]) for i in range(n)]) * grow, None
+
+
+def symmetrize_kernel(psf: np.ndarray, jacobian: np.ndarray, psf_row0: np.ndarray,
+                      psf_col0: np.ndarray, T: np.ndarray, dilation: np.ndarray, grow: float,
+                      flags: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+    """``symmetrize``: the rotation-averaged PSF dilated by ``dilation grow``, drawn on a
+    grid that holds the most dilated one (zero where ``flags`` are set)."""
+    n = psf.shape[0]
+    size = _symmetrized_size(psf.shape[1:], MAX_DILATION * grow)
+    image = np.zeros((n, size, size))
+    for i in range(n):
+        if flags[i] == 0:
+            image[i] = _draw_symmetrized(psf[i], jacobian[i], psf_row0[i], psf_col0[i],
+                                         dilation[i] * grow, size)
+    return np.full(n, np.nan), image
 
 
 def galsim_kernel(kernels: Kernels, i: int, jacobian: np.ndarray) -> galsim.GSObject:

@@ -8,6 +8,7 @@ import time
 
 from mcalflow.errors import McalflowError, McalflowValueError
 from mcalflow.pipeline.cluster import add_cluster_arguments
+from mcalflow.registry import ENGINES
 
 #: one error line, exit code 2, no traceback: what a user can cause (bad inputs, options,
 #: cuts, run directories: :class:`~mcalflow.errors.McalflowError`) and what the system
@@ -29,7 +30,7 @@ def register(sub) -> None:
     p.add_argument("--cut", action="append", dest="cuts", help="a cut (repeatable)")
     p.add_argument("--batch-size", type=int, dest="batch_size")
     p.add_argument("--npatch", type=int)
-    p.add_argument("--engine", choices=("galsim", "fourier"))
+    p.add_argument("--engine", choices=ENGINES.names, help=ENGINES.help())
     p.add_argument("--seed", type=int)
     p.add_argument("--no-progress", action="store_true")
     p.add_argument("--overwrite", action="store_true",

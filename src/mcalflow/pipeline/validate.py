@@ -25,6 +25,7 @@ from dataclasses import replace
 from typing import TYPE_CHECKING
 
 from mcalflow.pipeline.cluster import add_cluster_arguments
+from mcalflow.registry import ENGINES
 
 if TYPE_CHECKING:
     from mcalflow.pipeline.graph import InputPlan, Task
@@ -67,7 +68,7 @@ def _run_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--cut", action="append", dest="cuts", help="a cut (repeatable)")
     p.add_argument("--batch-size", type=int, dest="batch_size")
     p.add_argument("--npatch", type=int)
-    p.add_argument("--engine", choices=("galsim", "fourier"))
+    p.add_argument("--engine", choices=ENGINES.names, help=ENGINES.help())
     p.add_argument("--no-progress", action="store_true")
     p.add_argument("--overwrite", action="store_true",
                    help="remove a previous run's catalog, sums and summary in --out first")
