@@ -72,7 +72,7 @@ def _browser_paths() -> tuple[str, str]:
 
 
 @pytest.fixture(scope="module")
-def browser():
+def browser(tmp_path_factory):
     pytest.importorskip("panel", reason="the dashboard needs Panel (pip install 'mcalflow[test]')")
     webdriver = pytest.importorskip("selenium.webdriver",
                                     reason="browser tests need Selenium (pip install selenium)")
@@ -82,7 +82,9 @@ def browser():
 
     opts = Options()
     for arg in ("--headless=new", "--no-sandbox", "--disable-dev-shm-usage",
-                "--disable-gpu", "--window-size=1400,1700"):
+                "--disable-gpu", "--window-size=1400,1700",
+                # the profile under pytest's tmp (Chromium otherwise leaves one in /tmp)
+                f"--user-data-dir={tmp_path_factory.mktemp('chromium')}"):
         opts.add_argument(arg)
     opts.binary_location = chrome
     try:
