@@ -81,8 +81,8 @@ import galsim  # noqa: E402
 import numpy as np  # noqa: E402
 import scipy.fft as sfft  # noqa: E402
 
-from mcalflow.batch import build_table, measure_batch, measure_types  # noqa: E402
 from mcalflow.config import MetacalConfig  # noqa: E402
+from mcalflow.measurement import build_table, measure_batch, measure_types  # noqa: E402
 from mcalflow.metacal import engine_fourier as ef  # noqa: E402
 from mcalflow.metacal import get_metacal, make_kernels, psf_moments  # noqa: E402
 from mcalflow.metacal.fixnoise import fixnoise_fields  # noqa: E402

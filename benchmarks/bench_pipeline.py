@@ -23,9 +23,9 @@ import time
 
 import numpy as np
 
-from mcalflow.batch import measure_batch
 from mcalflow.config import MetacalConfig
 from mcalflow.io import MEDSFile, MEDSWriter
+from mcalflow.measurement import measure_batch
 from mcalflow.pipeline import RunSpec, run_survey
 from mcalflow.pipeline.cluster import dask_client
 from mcalflow.stamps import StampBatch

@@ -199,9 +199,9 @@ def _throughput_child(n_links: int, work: str) -> dict:
 def engine_rate(path: str, n: int = 1000, batch: int = 500, repeats: int = 3) -> tuple:
     """Objects/s of ``measure_batch`` in this process on one core (best of ``repeats``),
     and its CPU milliseconds per object (best of ``repeats``)."""
-    from mcalflow.batch import measure_batch
     from mcalflow.config import MetacalConfig
     from mcalflow.io import MEDSFile
+    from mcalflow.measurement import measure_batch
 
     src, cfg = MEDSFile(path), MetacalConfig(seed=2)
     batches = [src.read_batch(s, min(n, s + batch)) for s in range(0, n, batch)]

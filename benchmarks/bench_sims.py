@@ -25,8 +25,8 @@ import time
 
 import numpy as np
 
-from mcalflow.batch import measure_batch
 from mcalflow.config import MetacalConfig
+from mcalflow.measurement import measure_batch
 from mcalflow.sims.config import SimConfig
 from mcalflow.sims.render import render_range
 from mcalflow.sims.runner import member_batch
@@ -48,7 +48,7 @@ def render(cfg: SimConfig, n: int) -> tuple[float, list[StampBatch]]:
 
 def render_streamed(cfg: SimConfig, n: int, batch_size: int = 100) -> float:
     """Stamps per second reading ``n`` objects of every member from ``SimulatedStamps``,
-    range by range (the order of :func:`mcalflow.pipeline.validate.design_tasks`)."""
+    range by range (the order of :func:`mcalflow.pipeline.graph.design_tasks`)."""
     from mcalflow.sims.stream import clear_model_cache, design_sources
 
     sources = design_sources(cfg)

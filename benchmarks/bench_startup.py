@@ -83,9 +83,9 @@ def phases(sim: str, out: str, workers: int) -> tuple[list[tuple[str, float]], i
 
 def engine_rate(sim: str, n: int = 500) -> float:
     """Objects/s of ``measure_batch`` on one core on the simulation's first objects."""
-    from mcalflow.batch import measure_batch
     from mcalflow.config import MetacalConfig
     from mcalflow.io import open_input
+    from mcalflow.measurement import measure_batch
     from mcalflow.pipeline.plan import resolve_inputs
     from mcalflow.pipeline.spec import RunSpec
 

@@ -25,8 +25,8 @@ import galsim
 import numpy as np
 import pytest
 
-from mcalflow.batch import measure_types
 from mcalflow.config import KERNELS, MetacalConfig
+from mcalflow.measurement import measure_types
 from mcalflow.metacal import get_metacal
 from mcalflow.metacal.engine_fourier import metacal_fourier
 from mcalflow.metacal.wcs import galsim_wcs

@@ -9,8 +9,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from mcalflow.batch import measure_types
 from mcalflow.config import ESTIMATORS, KERNELS, MetacalConfig
+from mcalflow.measurement import measure_types
 from mcalflow.metacal import get_metacal
 from mcalflow.testing import PIXEL_JACOBIAN, brute_force_shear, ring_batch, rotated_jacobian
 

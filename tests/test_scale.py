@@ -67,6 +67,34 @@ def test_plan_tasks_cover_every_part_once_in_order():
         assert all(s == sizes[0] for s in sizes[:-1]) and sizes[-1] <= sizes[0]
 
 
+def test_a_paired_design_is_cut_range_by_range():
+    """Every task of a design's members holds the same objects of each member, so the
+    tasks finished at any moment (the live dashboard's sums) pair the halves; tiles of a
+    survey (unequal lengths, or unpaired) stay input by input."""
+    fp = {"size": 0, "mtime_ns": 0, "hash": "x"}
+    members = [InputPlan(name, 23, fp, half) for name, half in
+               (("plus", "plus"), ("minus", "minus"), ("plus_neg", "plus"),
+                ("minus_neg", "minus"))]
+    layout = Layout("cat", 5, "key")
+    every = {(p.input, p.start) for inp in members for p in layout.parts(inp)}
+    for max_tasks in (1, 2, 4096):
+        tasks = plan_tasks(members, 5, max_tasks)
+        assert len(tasks) <= max_tasks
+        got = [(p.input, p.start) for t in tasks for p in task_parts(t, layout)]
+        assert sorted(got) == sorted(every) and len(got) == len(every)
+        for t in tasks:
+            by_member = {}
+            for p in task_parts(t, layout):
+                by_member.setdefault(p.input, []).append(p.start)
+            assert len(by_member) == 4 and len({tuple(v) for v in by_member.values()}) == 1
+    assert len(plan_tasks(members, 5)) == 5  # 5 ranges of 4 parts
+    unequal = [members[0], InputPlan("minus", 22, fp, "minus")]
+    unpaired = [InputPlan(m.path, m.n, fp) for m in members]
+    for inputs in (unequal, unpaired):
+        order = [p.input for t in plan_tasks(inputs, 5) for p in task_parts(t, layout)]
+        assert order == sorted(order, key=[m.path for m in inputs].index)
+
+
 def test_bounded_graph_equals_the_per_part_graph(meds_path, tmp_path):
     per_part = _sync(_spec(meds_path, tmp_path / "a"))
     spec = _spec(meds_path, tmp_path / "b")

@@ -3,7 +3,13 @@
 import numpy as np
 import pytest
 
-from mcalflow.stats.bias import fit_mc, fit_nonlinear, paired_mc, weighted_lstsq
+from mcalflow.stats.bias import (
+    fit_mc,
+    fit_nonlinear,
+    nonlinear_jackknife,
+    paired_mc,
+    weighted_lstsq,
+)
 from mcalflow.stats.estimate import jackknife_cov
 from mcalflow.stats.sums import ShearSums
 from mcalflow.testing import paired_synthetic_sums, synthetic_catalog
@@ -83,6 +89,38 @@ def test_fit_nonlinear_against_polyfit():
     np.testing.assert_allclose([fit.alpha, fit.m], coef, rtol=1e-9)
     np.testing.assert_allclose(fit.alpha_err, np.sqrt(cov[0, 0]), rtol=1e-9)
     assert abs(fit.alpha - 0.8) < 4 * fit.alpha_err
+
+
+def test_nonlinear_jackknife_uses_the_shared_objects():
+    """Runs of one seed at several shears: an injected alpha is recovered (large here, for
+    the selection noise of the synthetic catalogs) and its error equals the spread of
+    alpha over leave-one-patch-out refits done by hand."""
+    m0, alpha0 = 2e-3, 30.0
+    gammas = (0.02, 0.04, 0.06, 0.08)
+    runs = []
+    for gam in gammas:
+        g = np.array([gam, 0.0]) * (1 + m0 + alpha0 * gam**2)
+        runs.append(((gam, 0.0), paired_synthetic_sums(CUTS, g, -g, **PAIRED | {"n": 40_000})))
+    fit, table = nonlinear_jackknife(runs, "s2n > 10")
+    assert list(table["gamma"]) == list(gammas)
+    assert abs(fit.alpha - alpha0) < 4 * fit.alpha_err and abs(fit.m - m0) < 4 * fit.m_err
+    assert fit.alpha > 5 * fit.alpha_err and fit.dof == 2
+    # by hand: drop patch k from every run, refit with the full sample's weights
+    w = 1 / table["B_err"].to_numpy() ** 2
+    X = np.column_stack([np.ones(4), np.array(gammas) ** 2])
+
+    def alpha_without(k):
+        keep = [p for p in range(20) if p != k]
+        b = [paired_mc(ShearSums(s.dataset.isel(patch=keep)), g).loc["s2n > 10", "m"]
+             for g, s in runs]
+        return np.linalg.solve(X.T @ (w[:, None] * X), X.T @ (w * b))[1]
+
+    samples = np.array([[alpha_without(k)] for k in range(20)])
+    np.testing.assert_allclose(fit.alpha_err, np.sqrt(jackknife_cov(samples)[0, 0]), rtol=1e-6)
+    with pytest.raises(ValueError, match="two or more"):
+        nonlinear_jackknife(runs[:1], "s2n > 10")
+    with pytest.raises(ValueError, match="cut"):
+        nonlinear_jackknife(runs, "s2n > 99")
 
 
 def test_lstsq_errors():

@@ -161,8 +161,7 @@ def test_streamed_run_resumes_by_parts_and_refuses_a_changed_simulation(tmp_path
 
 @pytest.mark.needs_shared_data
 def test_members_of_a_range_share_a_task_and_one_rendering(monkeypatch):
-    from mcalflow.pipeline.graph import InputPlan, Layout, task_parts
-    from mcalflow.pipeline.validate import design_tasks
+    from mcalflow.pipeline.graph import InputPlan, Layout, design_tasks, task_parts
     from mcalflow.sims import render
     from mcalflow.sims.stream import clear_model_cache, design_sources
 

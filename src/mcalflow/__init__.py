@@ -17,7 +17,7 @@ _WHERE = {
     "StampError": "mcalflow.stamps",
     "MetacalConfig": "mcalflow.config",
     "TYPES": "mcalflow.config",
-    "measure_batch": "mcalflow.batch",
+    "measure_batch": "mcalflow.measurement",
 }
 
 

@@ -11,8 +11,8 @@ from __future__ import annotations
 import argparse
 import time
 
-from mcalflow.batch import measure_batch
 from mcalflow.config import MetacalConfig
+from mcalflow.measurement import measure_batch
 from mcalflow.stats.sums import ShearSums
 
 

@@ -1,4 +1,10 @@
-"""`mcalflow dashboard DIR`, and the dashboard of `mcalflow run ... --dashboard`."""
+"""`mcalflow dashboard DIR`, and the dashboard of `mcalflow run ... --dashboard`.
+
+Building the ``mcalflow`` parser imports this module for every sub-command, and Panel
+is optional (``mcalflow[dashboard]``), so the dashboard's own modules (Panel, Bokeh,
+the sums) are imported when a page is served, after
+:func:`~mcalflow.dashboard.server.require_panel`.
+"""
 
 from __future__ import annotations
 
@@ -7,7 +13,8 @@ import os
 import sys
 
 from mcalflow.errors import InputNotFoundError, McalflowValueError
-from mcalflow.pipeline.cluster import add_cluster_arguments
+from mcalflow.pipeline.cli import USER_ERRORS
+from mcalflow.pipeline.cluster import add_cluster_arguments, cluster_options
 
 #: port of `mcalflow dashboard` (Bokeh's usual one); `run --dashboard` picks a free one
 DEFAULT_PORT = 5006
@@ -35,8 +42,6 @@ def register(sub) -> None:
 
 def _dashboard(args: argparse.Namespace) -> int:
     from mcalflow.dashboard.server import require_panel
-    from mcalflow.pipeline.cli import USER_ERRORS
-    from mcalflow.pipeline.cluster import cluster_options
 
     try:
         if not os.path.isdir(args.out):

@@ -25,7 +25,9 @@ import xarray as xr
 
 from mcalflow.errors import CutError
 from mcalflow.io.catalog import write_bytes_atomic
+from mcalflow.pipeline.cluster import dask_client
 from mcalflow.pipeline.live import run_key
+from mcalflow.pipeline.run import summarize_catalog
 from mcalflow.pipeline.saved_cuts import load_saved_cuts, save_cuts
 from mcalflow.stats.cuts import check_cuts
 from mcalflow.stats.sums import ShearSums
@@ -101,8 +103,6 @@ class ClientProvider:
         """The client (started now if needed)."""
         with self._lock:
             if self._client is None:
-                from mcalflow.pipeline.cluster import dask_client
-
                 self._client = self._stack.enter_context(
                     dask_client(**self._options, quiet=True))
                 print(f"mcalflow dashboard: cuts are computed on Dask, dashboard "
@@ -243,7 +243,7 @@ class CutStore:
         try:
             summarize = self._summarize
             if summarize is None:
-                from mcalflow.pipeline.run import summarize_catalog as summarize
+                summarize = summarize_catalog
             sums, _ = summarize(self.out, cuts, client=self.provider.get())
         except Exception as err:  # noqa: BLE001 - shown on the page, one line
             self._set(cuts, state="failed", error=f"failed: {' '.join(str(err).split())}")

@@ -18,6 +18,7 @@ import threading
 import time
 
 from mcalflow.errors import DashboardError
+from mcalflow.pipeline.cluster import dashboard_warning
 
 #: what to install when Panel is missing
 INSTALL_HINT = "pip install 'mcalflow[dashboard]' (or: pip install panel)"
@@ -74,8 +75,6 @@ class DashboardServer:
     """
 
     def __init__(self, app, address: str = "127.0.0.1", port: int = 0, allow_origin=()):
-        from mcalflow.pipeline.cluster import dashboard_warning
-
         self.app = app
         self.address = address
         self.port = int(port) or free_port(address)
@@ -93,6 +92,8 @@ class DashboardServer:
         return url(self.address, self.port)
 
     def _make(self, loop):
+        # Panel (optional) and its server's loop (tornado) are imported where a page is
+        # served: this module also answers require_panel() when Panel is missing
         from panel.io.server import get_server
 
         try:
@@ -110,7 +111,7 @@ class DashboardServer:
 
     def serve_forever(self) -> None:
         """Serve in this thread until interrupted (Ctrl-C)."""
-        from tornado.ioloop import IOLoop
+        from tornado.ioloop import IOLoop  # where a page is served (see _make)
 
         self._warn()
         server = self._make(IOLoop.current())
@@ -143,7 +144,7 @@ class DashboardServer:
         return self.url
 
     def _run(self) -> None:
-        from tornado.ioloop import IOLoop
+        from tornado.ioloop import IOLoop  # where a page is served (see _make)
 
         loop = IOLoop(make_current=False)
         asyncio.set_event_loop(loop.asyncio_loop)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import glob
+import hashlib
 import os
 from collections.abc import Iterable
 
@@ -45,8 +46,6 @@ class InMemoryStamps:
 
     def fingerprint(self) -> dict:
         """Content fingerprint (a hash of every array), as for files."""
-        import hashlib
-
         h = hashlib.blake2b(digest_size=16)
         for name in self.batch.__dataclass_fields__:
             value = getattr(self.batch, name)

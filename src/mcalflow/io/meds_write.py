@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import os
 import secrets
+from importlib.metadata import PackageNotFoundError, version
 from types import TracebackType
 
 import fitsio
@@ -307,8 +308,6 @@ class MEDSWriter:
 
 
 def _version() -> str:
-    from importlib.metadata import PackageNotFoundError, version
-
     try:
         return version("mcalflow")
     except PackageNotFoundError:  # running from a source tree

@@ -7,6 +7,7 @@ worker and read just its own index range.
 
 from __future__ import annotations
 
+import os
 from typing import Protocol, runtime_checkable
 
 from mcalflow.stamps import StampBatch
@@ -66,8 +67,6 @@ def check_range(start: int, stop: int, n: int, name: str) -> tuple[int, int]:
 
 def input_stem(path: str) -> str:
     """File name without directory and known stamp-file suffixes."""
-    import os
-
     base = os.path.basename(os.path.normpath(str(path)))
     for suffix in (".fits.fz", ".fits.gz", ".fits", ".fit", ".zarr"):
         if base.lower().endswith(suffix):

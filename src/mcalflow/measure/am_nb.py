@@ -19,12 +19,12 @@ from mcalflow import flags as F
 from mcalflow.measure.model_nb import (
     CHI2_MAX,
     col_range,
-    finalize,
     flux_s2n_one,
     pixel_metric,
     row_range,
     world_to_pixel,
 )
+from mcalflow.measure.result_nb import finalize, set_moments
 
 # |e| this close to 1 means a degenerate (line-like) weight: flag LOW_DET
 MIN_ONE_MINUS_E2 = 1e-10
@@ -288,13 +288,7 @@ def admom_one(image, weight, jac, row0, col0, T_guess, max_shift, conf, res):
             break
 
     if flag == 0:
-        T = Muu + Mvv
-        res.T = T
-        res.e1 = (Muu - Mvv) / T
-        res.e2 = 2.0 * Muv / T
-        res.Irr = Mvv
-        res.Irc = Muv
-        res.Icc = Muu
+        set_moments(res, Mvv, Muv, Muu)
         flux, s2n = flux_s2n_one(image, weight, jac, res.row, res.col, Muu, Muv, Mvv)
         res.flux = flux
         res.s2n = s2n

@@ -27,13 +27,13 @@ from mcalflow.measure.am_nb import AdmomConfig, admom_one
 from mcalflow.measure.model_nb import (
     any_good,
     col_range,
-    finalize,
     flux_s2n_one,
     pixel_metric,
     row_range,
     world_to_pixel,
 )
 from mcalflow.measure.result import RESULT_DTYPE, VALUE_KEYS
+from mcalflow.measure.result_nb import finalize
 
 SIGMA_G = 0.5
 T_FLOOR_FRAC = 0.1

@@ -13,9 +13,7 @@ from __future__ import annotations
 
 import math
 
-from numba import literal_unroll, njit
-
-from mcalflow.measure.result import BLANKED_KEYS, VALUE_KEYS
+from numba import njit
 
 CHI2_MAX = 60.0
 
@@ -145,26 +143,6 @@ def any_good(weight):
             if weight[r, c] > 0.0:
                 return True
     return False
-
-
-@njit(cache=True, nogil=True)
-def finalize(flag, res, fail_bit):
-    """Blank a flagged result and make sure an unflagged one is finite; store the flags.
-
-    ``res`` is a record of :data:`~mcalflow.measure.result.RESULT_DTYPE`; ``row`` and
-    ``col`` are kept even when flagged so callers know where the estimator ended. A
-    non-finite unflagged result (e.g. from NaN pixels) gets ``fail_bit``. Sets
-    ``res.flags`` and returns it.
-    """
-    if flag == 0:
-        for key in literal_unroll(VALUE_KEYS):
-            if not math.isfinite(res[key]):
-                flag = fail_bit
-    if flag != 0:
-        for key in literal_unroll(BLANKED_KEYS):
-            res[key] = math.nan
-    res.flags = flag
-    return flag
 
 
 @njit(cache=True, nogil=True)

@@ -6,7 +6,8 @@ from numba import njit
 
 from mcalflow import flags as F
 from mcalflow.measure.am_nb import _weighted_sums
-from mcalflow.measure.model_nb import any_good, finalize, flux_s2n_one
+from mcalflow.measure.model_nb import any_good, flux_s2n_one
+from mcalflow.measure.result_nb import finalize, set_moments
 
 
 @njit(cache=True, nogil=True)
@@ -29,12 +30,7 @@ def wmom_one(image, weight, jac, row0, col0, sigma2, res):
     T = Icc + Irr
     if not T > 0.0:
         return finalize(F.NONPOS_SIZE, res, F.FIT_FAILED)
-    res.T = T
-    res.e1 = (Icc - Irr) / T
-    res.e2 = 2.0 * Irc / T
-    res.Irr = Irr
-    res.Irc = Irc
-    res.Icc = Icc
+    set_moments(res, Irr, Irc, Icc)
     flux, s2n = flux_s2n_one(image, weight, jac, row0, col0, sigma2, 0.0, sigma2)
     res.flux = flux
     res.s2n = s2n

@@ -211,7 +211,7 @@ def _symmetrized_size(psf_shape, dilation: float) -> int:
 
 
 def _draw_symmetrized(psf, jacobian, row0, col0, dilation, size) -> np.ndarray:
-    import galsim
+    import galsim  # only the symmetrize kernel needs it here (see wcs.py)
 
     wcs = galsim_wcs(jacobian)
     psf_ii = galsim.InterpolatedImage(

@@ -32,7 +32,7 @@ def galsim_version() -> str:
     try:
         return metadata.version("galsim")
     except metadata.PackageNotFoundError:  # pragma: no cover - GalSim is a dependency
-        import galsim
+        import galsim  # only here: importing GalSim is what the cache saves
 
         return galsim.__version__
 

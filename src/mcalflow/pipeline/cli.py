@@ -1,13 +1,26 @@
-"""`mcalflow run` and `mcalflow summarize`."""
+"""`mcalflow run` and `mcalflow summarize`.
+
+Building the ``mcalflow`` parser imports this module for every sub-command, so the
+pipeline's modules (inputs, graph, sums, report: numba kernels, xarray, pyarrow, Dask)
+and the dashboard's are imported inside the commands, where the order of the imports
+and the cluster's start matters (see :func:`_run`).
+"""
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import sys
 import time
 
 from mcalflow.errors import McalflowError, McalflowValueError
-from mcalflow.pipeline.cluster import add_cluster_arguments
+from mcalflow.pipeline.cluster import (
+    StartingClient,
+    add_cluster_arguments,
+    cluster_options,
+    dask_client,
+)
+from mcalflow.pipeline.lock import run_lock
 from mcalflow.registry import ENGINES
 
 #: one error line, exit code 2, no traceback: what a user can cause (bad inputs, options,
@@ -69,11 +82,6 @@ def _spec(args: argparse.Namespace):
 
 
 def _run(args: argparse.Namespace) -> int:
-    import contextlib
-
-    from mcalflow.pipeline.cluster import StartingClient, cluster_options
-    from mcalflow.pipeline.lock import run_lock
-
     hold = contextlib.ExitStack()
     try:
         if args.dry_run:
@@ -115,6 +123,7 @@ def _run(args: argparse.Namespace) -> int:
             # layouts are checked on the workers; run-directory errors before any work
             plan = plan_run(spec, client=client, opened=opened)
             if args.dashboard:  # beside the Dask dashboard; stops with the run
+                # here, not at the top: dashboard.cli imports USER_ERRORS from this module
                 from mcalflow.dashboard.cli import serve_run
 
                 hold.callback(serve_run(spec.out, client, args.dashboard_port).stop)
@@ -166,7 +175,6 @@ def _duration(seconds: float) -> str:
 
 
 def _summarize(args: argparse.Namespace) -> int:
-    from mcalflow.pipeline.cluster import cluster_options, dask_client
     from mcalflow.pipeline.report import format_summary
     from mcalflow.pipeline.run import complete_prefix, part_files, summarize_catalog
     from mcalflow.pipeline.saved_cuts import CUTS_JSON, load_saved_cuts

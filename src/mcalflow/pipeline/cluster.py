@@ -185,7 +185,7 @@ def cluster_options(args: argparse.Namespace) -> dict[str, Any]:
         if given or args.dashboard_address:
             raise ClusterConfigError("--tls-* and --dashboard-address do not apply to "
                                      "--cluster: set tls: and scheduler_options: in its file")
-        from mcalflow.pipeline.jobqueue import load_cluster_config
+        from mcalflow.pipeline.jobqueue import load_cluster_config  # jobqueue imports this module
 
         return {"jobqueue": load_cluster_config(args.cluster_file)}
     if args.scheduler is None:
@@ -263,6 +263,8 @@ def _probe_scheduler(address: str, security: Security, timeout: float) -> None:
     certificate says so only after the handshake. ``timeout`` (seconds) bounds the
     connection and the reply.
     """
+    # with distributed's (see the module docstring): only a remote scheduler is probed,
+    # and asyncio alone is ~0.1 s of every command's start
     import asyncio
     import ssl
     from concurrent.futures import ThreadPoolExecutor
@@ -353,7 +355,7 @@ def dask_client(
     from distributed import Client, LocalCluster, Security
 
     if jobqueue is not None:
-        from mcalflow.pipeline.jobqueue import start_cluster
+        from mcalflow.pipeline.jobqueue import start_cluster  # jobqueue imports this module
 
         cluster = start_cluster(jobqueue)  # says what it submitted, even when quiet
         try:

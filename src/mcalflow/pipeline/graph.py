@@ -29,14 +29,15 @@ from functools import partial, reduce
 import dask.bag as db
 import numpy as np
 import pyarrow as pa
+from dask.diagnostics import ProgressBar
 
-from mcalflow.batch import measure_batch
 from mcalflow.config import MetacalConfig
 from mcalflow.errors import McalflowValueError
 from mcalflow.io.catalog import conform, part_info, part_name, read_catalog, write_part
 from mcalflow.io.fingerprint import fingerprint, token
 from mcalflow.io.inputs import open_input
 from mcalflow.io.protocol import StampSource, has_rows
+from mcalflow.measurement import measure_batch
 from mcalflow.stats.patches import assign_patches, patches_from_groups
 from mcalflow.stats.report import REPORT_COLUMNS, RunReport
 from mcalflow.stats.sums import ShearSums, required_columns
@@ -45,6 +46,10 @@ from mcalflow.stats.sums import ShearSums, required_columns
 #: task per part would be 2e6 tasks for 1e9 objects at 500 per part. Below this many
 #: parts every task is one part.
 MAX_TASKS = 4096
+#: most members of one paired design (+/-g, +/-noise, 90-degree rotations: 8) that are
+#: cut into tasks range by range (:func:`plan_tasks`); more inputs are tiles of a survey,
+#: cut input by input so that a task reads few files
+MAX_DESIGN_MEMBERS = 8
 
 
 @dataclass(frozen=True)
@@ -182,11 +187,17 @@ def plan_tasks(inputs: list[InputPlan], batch_size: int,
                max_tasks: int = MAX_TASKS) -> list[Task]:
     """Cut the parts of all inputs into at most ``max_tasks`` tasks of equal part counts.
 
-    O(inputs + tasks): parts are never listed. The grouping depends only on the inputs,
-    the batch size and ``max_tasks``.
+    The members of one paired design (:func:`is_design`) are cut range by range
+    (:func:`design_tasks`), so that the finished tasks always hold the same objects of
+    every member and sums taken while the run is in flight (the live dashboard) pair
+    them; any other set of inputs is cut input by input. O(inputs + tasks): parts are
+    never listed. The grouping depends only on the inputs, the batch size and
+    ``max_tasks``.
     """
     if batch_size < 1:
         raise McalflowValueError("batch size must be >= 1", batch_size)
+    if is_design(inputs):
+        return design_tasks(inputs, batch_size, max_tasks)
     counts = [-(-inp.n // batch_size) for inp in inputs]
     per_task = partition_size(sum(counts), max_tasks)
     tasks, current, room = [], [], per_task
@@ -203,6 +214,44 @@ def plan_tasks(inputs: list[InputPlan], batch_size: int,
     if current:
         tasks.append(Task(tuple(current)))
     return tasks
+
+
+def is_design(inputs: list[InputPlan]) -> bool:
+    """Whether ``inputs`` are the members of one paired design: 2 to
+    :data:`MAX_DESIGN_MEMBERS` inputs, each in a half, all of one length (object ``k`` of
+    each is the same galaxy, as ``mcalflow sim --paired`` writes them)."""
+    return (2 <= len(inputs) <= MAX_DESIGN_MEMBERS
+            and all(inp.half is not None for inp in inputs)
+            and len({inp.n for inp in inputs}) == 1)
+
+
+def design_tasks(inputs: list[InputPlan], batch_size: int,
+                 max_tasks: int = MAX_TASKS) -> list[Task]:
+    """Tasks in which object range ``k`` of every input is measured together.
+
+    Each task holds the parts of one or more consecutive ranges, range by range and,
+    within a range, one part per input in input order (at most ``max_tasks`` tasks).
+
+    Parameters
+    ----------
+    inputs : list of InputPlan
+        The members of one design (all of the same length).
+    batch_size : int
+    max_tasks : int
+
+    Returns
+    -------
+    list of Task
+    """
+    sizes = {inp.n for inp in inputs}
+    if len(sizes) != 1:
+        raise McalflowValueError("the members of a design have one length", sorted(sizes))
+    n = sizes.pop()
+    n_ranges = -(-n // batch_size)
+    per = partition_size(n_ranges, max_tasks)
+    return [Task(tuple((inp, r * batch_size, min(n, (r + 1) * batch_size))
+                       for r in range(first, min(first + per, n_ranges)) for inp in inputs))
+            for first in range(0, n_ranges, per)]
 
 
 def partition_size(n_parts: int, max_tasks: int = MAX_TASKS) -> int:
@@ -386,14 +435,13 @@ def compute(graph, client=None, progress: bool = False):
     if client is not None:
         future = client.compute(graph)
         if progress:
+            # distributed only with a client: a dry run or a run in this process has none
             from distributed import progress as dask_progress
 
             dask_progress(future, interval="1s")
             print()
         return future.result()
     if progress:
-        from dask.diagnostics import ProgressBar
-
         with ProgressBar():
             return graph.compute()
     return graph.compute()

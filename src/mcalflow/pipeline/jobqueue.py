@@ -347,6 +347,8 @@ def make_security(config: JobQueueConfig) -> Security | None:
     ClusterConfigError
         ``tls: true`` without the ``cryptography`` package.
     """
+    # here, as in pipeline.cluster: the file is checked (load_cluster_config) before
+    # anything starts, without distributed
     from distributed import Security
 
     if config.tls is False:

@@ -40,7 +40,7 @@ import xarray as xr
 
 from mcalflow.errors import InputError
 from mcalflow.io.catalog import write_bytes_atomic
-from mcalflow.pipeline.graph import SumsSpec, Totals, run_task
+from mcalflow.pipeline.graph import SumsSpec, Totals, build_graph, run_task
 from mcalflow.stats.report import RunReport
 from mcalflow.stats.sums import ShearSums
 
@@ -301,8 +301,7 @@ def compute_live(plan, config, sums_spec: SumsSpec, out: str, client=None,
     writer = ProgressWriter(out, plan, sums_spec, link, interval)
     try:
         if client is None:
-            from mcalflow.pipeline.graph import build_graph
-            from mcalflow.pipeline.run import compute
+            from mcalflow.pipeline.run import compute  # a cycle: run imports this module
 
             totals = compute(build_graph(plan.tasks, plan.layout, config, sums_spec), None,
                              progress)
@@ -317,6 +316,8 @@ def compute_live(plan, config, sums_spec: SumsSpec, out: str, client=None,
 
 def _stream(plan, config, sums_spec: SumsSpec, client, writer: ProgressWriter,
             progress: bool) -> Totals:
+    # here, not at the top: the dashboard reads this module's progress files and needs
+    # neither distributed (~0.6 s) nor tqdm
     from distributed import as_completed
     from tqdm import tqdm
 

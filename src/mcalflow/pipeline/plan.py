@@ -32,6 +32,7 @@ from mcalflow.pipeline.graph import (
 )
 from mcalflow.pipeline.live import PROGRESS_FILE
 from mcalflow.pipeline.spec import RUN_JSON, RunSpec, check_same_run, write_run_json
+from mcalflow.sims.design import SimDescription
 from mcalflow.stats.patches import fit_patch_centers, sample_positions
 
 #: at most this many sky positions are read to fit patch centres (spread evenly over the
@@ -218,8 +219,6 @@ def _expand(spec: RunSpec) -> tuple[list, dict[str, str] | None, tuple | None]:
     if len(spec.inputs) != 1:
         raise RunError(f"a simulation directory ({sim_dirs[0]}) is measured on its own; "
                          "pass it alone, or name its member files instead")
-    from mcalflow.sims.design import SimDescription
-
     sim_dir = sim_dirs[0]
     sim_json = os.path.join(sim_dir, "sim.json")
     desc = SimDescription.read(sim_json)

@@ -70,7 +70,7 @@ def write_outputs(out: str, sums: ShearSums, report: RunReport, summary: dict,
 
     ``summary`` gains the flag counts and the figure path; it is returned.
     """
-    from mcalflow.pipeline.plots import plot_run
+    from mcalflow.pipeline.plots import plot_run  # matplotlib (~1 s) only for the figure
 
     write_bytes_atomic(os.path.join(out, "sums.nc"), sums.to_netcdf())
     summary["flag_counts"] = report.flag_counts()

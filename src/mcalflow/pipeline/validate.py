@@ -11,24 +11,30 @@ Where the members of a galaxy land. Parts are per input, so object ``k`` of ever
 is in part ``k // batch_size`` of that member: the same object range, and the same
 jackknife patch (``patch = k // patch_size``, the sims' group index, carried by every
 member). The estimates only need the patch (the leave-one-out sums remove all members of a
-galaxy together) and the complete sums. The tasks here (:func:`design_tasks`) also put
-part ``k`` of every member in one task, in design order, so a worker renders the
-noiseless image of a galaxy once per shear sign and rotation and reuses it for the
-negated-noise member (an exact reuse: :data:`mcalflow.sims.stream.MODEL_CACHE_RANGES`).
+galaxy together) and the complete sums. The planner's tasks
+(:func:`mcalflow.pipeline.graph.design_tasks`) also put part ``k`` of every member in
+one task, in design order, so a worker renders the noiseless image of a galaxy once per
+shear sign and rotation and reuses it for the negated-noise member (an exact reuse:
+:data:`mcalflow.sims.stream.MODEL_CACHE_RANGES`).
+
+Building the ``mcalflow`` parser imports this module for every sub-command, so the
+pipeline's and the simulations' modules are imported inside the functions that use them.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import sys
-from dataclasses import replace
 from typing import TYPE_CHECKING
 
-from mcalflow.pipeline.cluster import add_cluster_arguments
+from mcalflow.pipeline.cli import USER_ERRORS
+from mcalflow.pipeline.cluster import StartingClient, add_cluster_arguments, cluster_options
+from mcalflow.pipeline.lock import run_lock
 from mcalflow.registry import ENGINES
+from mcalflow.sims.cli import design_arguments, sim_config
 
 if TYPE_CHECKING:
-    from mcalflow.pipeline.graph import InputPlan, Task
     from mcalflow.pipeline.plan import OpenedInputs, RunPlan
     from mcalflow.pipeline.run import RunResult
     from mcalflow.pipeline.spec import RunSpec
@@ -41,8 +47,6 @@ DEFAULT_SHEAR = (0.02, 0.0)
 
 def register(sub) -> None:
     """Add the ``validate`` command group (``bdk``, ``rg``, ``toy``)."""
-    from mcalflow.sims.cli import design_arguments
-
     val = sub.add_parser("validate", help="a paired simulation rendered inside the workers "
                                           "and measured in the same task: m and c")
     kinds = val.add_subparsers(dest="validate_kind", required=True)
@@ -74,41 +78,6 @@ def _run_arguments(p: argparse.ArgumentParser) -> None:
                    help="remove a previous run's catalog, sums and summary in --out first")
 
 
-def design_tasks(inputs: list[InputPlan], batch_size: int,
-                 max_tasks: int | None = None) -> list[Task]:
-    """Tasks in which object range ``k`` of every input is measured together.
-
-    Each task holds the parts of one or more consecutive ranges, range by range and,
-    within a range, one part per input in input order (at most ``max_tasks`` tasks).
-
-    Parameters
-    ----------
-    inputs : list of InputPlan
-        The members of one design (all of the same length).
-    batch_size : int
-    max_tasks : int, optional
-        Default :data:`mcalflow.pipeline.graph.MAX_TASKS`.
-
-    Returns
-    -------
-    list of Task
-    """
-    from mcalflow.pipeline.graph import MAX_TASKS, Task
-
-    sizes = {inp.n for inp in inputs}
-    if len(sizes) != 1:
-        raise ValueError(f"the members of a design have one length (got {sorted(sizes)})")
-    n = sizes.pop()
-    n_ranges = -(-n // batch_size)
-    per = max(1, -(-n_ranges // (max_tasks or MAX_TASKS)))
-    tasks = []
-    for first in range(0, n_ranges, per):
-        segments = tuple((inp, r * batch_size, min(n, (r + 1) * batch_size))
-                         for r in range(first, min(first + per, n_ranges)) for inp in inputs)
-        tasks.append(Task(segments))
-    return tasks
-
-
 def streamed_spec(design: SimConfig | ToyDesign, out: str, **run) -> RunSpec:
     """The RunSpec of a streamed validation of ``design``.
 
@@ -136,8 +105,8 @@ def run_validation(spec: RunSpec, client=None, progress: bool = True,
                    opened: OpenedInputs | None = None) -> tuple[RunPlan, RunResult]:
     """Plan and run a streamed validation (``spec`` from :func:`streamed_spec`).
 
-    As :func:`~mcalflow.pipeline.run.run_survey`, with the tasks of
-    :func:`design_tasks`.
+    As :func:`~mcalflow.pipeline.run.run_survey` (whose planner cuts a design's members
+    range by range: :func:`~mcalflow.pipeline.graph.design_tasks`).
 
     Parameters
     ----------
@@ -152,13 +121,11 @@ def run_validation(spec: RunSpec, client=None, progress: bool = True,
     -------
     (RunPlan, RunResult)
     """
-    from mcalflow.pipeline.lock import run_lock
     from mcalflow.pipeline.plan import plan_run
     from mcalflow.pipeline.run import run_survey
 
     with run_lock(spec.out):
         plan = plan_run(spec, client=client, opened=opened)
-        plan = replace(plan, tasks=design_tasks(plan.inputs, spec.batch_size))
         return plan, run_survey(spec, client=client, progress=progress, plan=plan)
 
 
@@ -171,7 +138,6 @@ def _design(args: argparse.Namespace, step: float) -> SimConfig | ToyDesign:
         if args.n < 1:
             raise ValueError(f"--n must be >= 1 (got {args.n})")
         return ToyDesign(args.n, args.seed, tuple(args.shear), args.rotate, ToyConfig(step=step))
-    from mcalflow.sims.cli import sim_config
     from mcalflow.sims.cosmos import SizeFluxKDE
 
     cfg = sim_config(args, paired=True)
@@ -180,12 +146,6 @@ def _design(args: argparse.Namespace, step: float) -> SimConfig | ToyDesign:
 
 
 def _validate(args: argparse.Namespace) -> int:
-    import contextlib
-
-    from mcalflow.pipeline.cli import USER_ERRORS
-    from mcalflow.pipeline.cluster import StartingClient, cluster_options
-    from mcalflow.pipeline.lock import run_lock
-
     errors = (*USER_ERRORS, ValueError)  # SimConfig refuses bad options with ValueError
     hold = contextlib.ExitStack()
     try:

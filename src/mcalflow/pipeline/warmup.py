@@ -14,15 +14,31 @@ import sys
 import threading
 import time
 
-from mcalflow.batch import measure_batch
+from numba.core import event
+
 from mcalflow.config import MetacalConfig
 from mcalflow.io.inputs import open_input
 from mcalflow.io.protocol import has_rows
+from mcalflow.measurement import measure_batch
 from mcalflow.metacal.engine_fourier import load_tables
 
-#: seconds before the warm-up says what it is doing: a warm cache loads in well under
-#: this, so the message appears only when kernels are really being compiled
+#: seconds of compiling before the warm-up says what it is doing (a short compile needs
+#: no message; a warm cache compiles nothing and says nothing, however loaded the machine)
 NOTICE_AFTER = 1.0
+
+
+class _CompileListener(event.Listener):
+    """Sets ``started`` when numba compiles anything (its ``numba:compile`` event fires
+    after a cache miss only: loading a cached kernel is not compiling)."""
+
+    def __init__(self) -> None:
+        self.started = threading.Event()
+
+    def on_start(self, ev: event.Event) -> None:
+        self.started.set()
+
+    def on_end(self, ev: event.Event) -> None:
+        pass
 
 
 def warm_kernels(path: str, config: MetacalConfig, start: int = 0, quiet: bool = False,
@@ -52,22 +68,26 @@ def warm_kernels(path: str, config: MetacalConfig, start: int = 0, quiet: bool =
     load_tables()  # imports GalSim: not compiling, so not inside the timed notice
     t0 = time.perf_counter()
     done = threading.Event()
+    compiling = _CompileListener()
 
     def notice() -> None:
-        if not done.wait(NOTICE_AFTER) and not quiet:
+        if compiling.started.wait() and not done.wait(NOTICE_AFTER) and not quiet:
             print("mcalflow run: compiling numba kernels (first run after an install only; "
                   "later runs load them from the cache)...", file=sys.stderr, flush=True)
 
     thread = threading.Thread(target=notice, daemon=True)
     thread.start()
     try:
-        source = source if source is not None else open_input(path)
-        measure_batch(source.read_batch(start, min(len(source), start + 2)), config)
+        with event.install_listener("numba:compile", compiling):
+            source = source if source is not None else open_input(path)
+            measure_batch(source.read_batch(start, min(len(source), start + 2)), config)
     finally:
+        compiled = compiling.started.is_set()
         done.set()
+        compiling.started.set()  # wake the notice, which then sees done
         thread.join()
     elapsed = time.perf_counter() - t0
-    if elapsed > NOTICE_AFTER and not quiet:
+    if elapsed > NOTICE_AFTER and compiled and not quiet:
         print(f"mcalflow run: kernels compiled in {elapsed:.0f} s", file=sys.stderr, flush=True)
     return elapsed
 

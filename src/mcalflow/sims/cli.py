@@ -1,13 +1,22 @@
-"""``mcalflow sim {bdk, rg, toy, figures}``: a thin layer over :mod:`mcalflow.sims`."""
+"""``mcalflow sim {bdk, rg, toy, figures}``: a thin layer over :mod:`mcalflow.sims`.
+
+Building the ``mcalflow`` parser imports this module for every sub-command, so the
+modules that render, write and plot (GalSim, numba, Dask, matplotlib) are imported in
+the command that uses them.
+"""
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import sys
 from pathlib import Path
 from typing import Any
 
-from mcalflow.pipeline.cluster import add_cluster_arguments
+from mcalflow.errors import ClusterConfigError
+from mcalflow.pipeline.cli import USER_ERRORS
+from mcalflow.pipeline.cluster import add_cluster_arguments, cluster_options, dask_client
+from mcalflow.sims.config import DEFAULT_FLUX_SCALE, DEFAULT_NOISE_SIGMA, SimConfig
 
 
 def register(sub) -> None:
@@ -47,8 +56,6 @@ def design_arguments(p: argparse.ArgumentParser, kind: str,
                      shear_default: tuple[float, float] | None) -> None:
     """The options that decide what is simulated, shared by ``mcalflow sim bdk|rg`` and
     ``mcalflow validate bdk|rg`` (:func:`sim_config` reads them back)."""
-    from mcalflow.sims.config import DEFAULT_FLUX_SCALE, DEFAULT_NOISE_SIGMA
-
     p.add_argument("--n", type=int, required=True, help="number of galaxies")
     p.add_argument("--shear", type=float, nargs=2, default=shear_default, metavar=("G1", "G2"))
     p.add_argument("--seed", type=int, default=0)
@@ -85,8 +92,6 @@ def sim_config(args: argparse.Namespace, *, paired: bool, preselect: float | Non
     field_size : int, optional
         Objects per random-shear field (RG without ``--shear``).
     """
-    from mcalflow.sims.config import SimConfig
-
     kw = {}
     if args.kind == "bdk":
         kw.update(stars=args.stars, knots=not args.no_knots, renderer=args.renderer)
@@ -133,9 +138,6 @@ def cluster_for(args: argparse.Namespace) -> dict[str, Any] | None:
         As :func:`~mcalflow.pipeline.cluster.cluster_options`, and for
         ``--dashboard-address`` without a cluster.
     """
-    from mcalflow.errors import ClusterConfigError
-    from mcalflow.pipeline.cluster import cluster_options
-
     options = cluster_options(args)
     if options.get("workers") != 1:
         return options
@@ -146,10 +148,6 @@ def cluster_for(args: argparse.Namespace) -> dict[str, Any] | None:
 
 
 def _run_image(args) -> int:
-    import contextlib
-
-    from mcalflow.pipeline.cli import USER_ERRORS
-    from mcalflow.pipeline.cluster import dask_client
     from mcalflow.sims.cosmos import SizeFluxKDE
     from mcalflow.sims.runner import run_sim
 

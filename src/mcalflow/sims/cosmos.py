@@ -11,6 +11,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
+import fitsio
 import numpy as np
 
 from mcalflow.sims.paths import shared_file
@@ -49,8 +50,6 @@ class SizeFluxKDE:
     @classmethod
     def cosmos(cls, path: str | Path | None = None, flux_scale: float = 1.0) -> SizeFluxKDE:
         """The KDE of the Sersic fits (``hlr[:, 0]``, ``flux[:, 0]``) of viable galaxies."""
-        import fitsio
-
         path = Path(path) if path is not None else shared_file("cosmos_fits", FITS_NAME)
         data = fitsio.read(str(path), columns=["hlr", "flux", "viable_sersic"])
         ok = (data["viable_sersic"] == 1) & (data["hlr"][:, 0] > 0) & (data["flux"][:, 0] > 0)

@@ -5,17 +5,17 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+from matplotlib.figure import Figure  # not pyplot: the process's backend is left alone
 
 from mcalflow.sims.config import SimConfig
 from mcalflow.sims.design import Member
+from mcalflow.sims.preselect import measured_s2n
 from mcalflow.sims.render import draw_object, render_noiseless, render_range
 from mcalflow.stamps import pixel_jacobian
 
 
 def s2n_sample(n: int = 3000, seed: int = 1, chunk: int = 500) -> dict[str, np.ndarray]:
     """Model S/N of the noiseless renderings and admom S/N of the noisy BDK images."""
-    from mcalflow.sims.preselect import measured_s2n
-
     cfg = SimConfig(kind="bdk", n=n, seed=seed)
     model, measured, flags = [], [], []
     jac = pixel_jacobian(cfg.scale)
@@ -33,8 +33,6 @@ def s2n_sample(n: int = 3000, seed: int = 1, chunk: int = 500) -> dict[str, np.n
 
 def plot_examples(path: Path, seed: int = 2, ncol: int = 6) -> Path:
     """Fig. 2: BDK and RG example stamps, noiseless and at the default noise level."""
-    from matplotlib.figure import Figure  # not pyplot: the process's backend is left alone
-
     rows = []
     for kind in ("bdk", "rg"):
         cfg = SimConfig(kind=kind, n=ncol, seed=seed, shear=(0.0, 0.0))
@@ -59,8 +57,6 @@ def plot_examples(path: Path, seed: int = 2, ncol: int = 6) -> Path:
 
 def plot_s2n(path: Path, sample: dict[str, np.ndarray]) -> Path:
     """Fig. 3: histogram of S/N for the default BDK sim."""
-    from matplotlib.figure import Figure  # not pyplot: the process's backend is left alone
-
     bins = np.logspace(0, 3, 61)
     fig = Figure(figsize=(5, 3.5))
     ax = fig.subplots()

@@ -4,13 +4,11 @@ from __future__ import annotations
 
 import numpy as np
 
+from mcalflow.measure import admom
+
 
 def measured_s2n(image, weight, jacobian, row0, col0) -> tuple[np.ndarray, np.ndarray]:
     """Adaptive-moments model S/N and flags of a batch (``mcalflow.measure.admom``)."""
-    try:
-        from mcalflow.measure import admom
-    except ImportError:
-        from mcalflow.measure.am import admom
     res = admom(image, weight, jacobian, row0, col0)
     return np.asarray(res["s2n"], dtype=float), np.asarray(res["flags"])
 

@@ -25,6 +25,8 @@ import dask.bag as db
 import numpy as np
 import pandas as pd
 
+from mcalflow.io.meds_write import MEDSWriter
+from mcalflow.io.zarr_store import write_zarr
 from mcalflow.sims.config import SimConfig
 from mcalflow.sims.design import Member, SimDescription
 from mcalflow.sims.preselect import measured_s2n, preselect_mask
@@ -100,6 +102,8 @@ def _worker_threads(client: Client | None) -> int:
 
 
 def _progress(total: int, desc: str, enabled: bool):
+    # here, not at the top: only the driver shows a bar, and the workers that import this
+    # module for its render tasks would pay ~0.1 s for tqdm
     from tqdm import tqdm
 
     return tqdm(total=total, desc=desc, unit="obj", disable=not enabled, smoothing=0.1)
@@ -167,8 +171,6 @@ def run_sim(cfg: SimConfig, out: str | Path, *, client: Client | None = None,
     SimDescription
         What was written to ``sim.json``.
     """
-    from mcalflow.io.meds_write import MEDSWriter
-
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     if (out / "sim.json").exists() and not overwrite:
@@ -246,8 +248,6 @@ def run_sim(cfg: SimConfig, out: str | Path, *, client: Client | None = None,
 
 
 def _write_zarr(path: Path, batch: StampBatch, append: bool) -> None:
-    from mcalflow.io.zarr_store import write_zarr
-
     write_zarr(path, batch, append=append, overwrite=not append)
 
 

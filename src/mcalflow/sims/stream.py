@@ -12,7 +12,7 @@ so it pickles to any worker.
 Members differing only in the sign of the noise (``plus`` / ``plus_neg``) have the same
 noiseless image. A process keeps the noiseless images of its last few ranges
 (:data:`MODEL_CACHE_RANGES`), so when the parts of one range of every member are measured
-in one task (:func:`mcalflow.pipeline.validate.design_tasks`), each galaxy is rendered
+in one task (:func:`mcalflow.pipeline.graph.design_tasks`), each galaxy is rendered
 once per shear sign and rotation. The cache holds outputs of the same rendering
 function, so a hit is exact.
 
@@ -55,7 +55,7 @@ _cache_lock = threading.Lock()
 
 
 def _versions() -> dict:
-    import galsim
+    import galsim  # here, not at the top: the toy model's sources need no GalSim
 
     return {"render_version": RENDER_VERSION, "galsim": galsim.__version__,
             "numpy": np.__version__}
@@ -131,6 +131,8 @@ class SimulatedStamps:
 
     def read_batch(self, start: int, stop: int) -> StampBatch:
         """Objects ``start <= i < stop`` rendered now (as ``mcalflow sim`` writes them)."""
+        # here, not at the top: the renderer imports GalSim and its numba kernels, which
+        # the toy model's sources (ToyCatalog, below) do not need
         from mcalflow.sims.render import render_range
         from mcalflow.sims.runner import member_batch
 

@@ -6,6 +6,7 @@ weak-shear nonlinearity, ``B(gamma) = m + alpha gamma^2``.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -19,6 +20,7 @@ from mcalflow.stats.shear import (
     sel,
     total,
 )
+from mcalflow.stats.sums import ShearSums
 
 
 def paired_mc(sums, g_true, correct_selection: bool = True) -> pd.DataFrame:
@@ -45,13 +47,26 @@ def paired_mc(sums, g_true, correct_selection: bool = True) -> pd.DataFrame:
         Indexed by ``cut``, columns ``m, m_err, m1, m1_err, m2, m2_err, c1, c1_err,
         c2, c2_err, npatch``.
     """
+    tot, loo, occ = _paired_params(sums, g_true, correct_selection)
+    cols = {}
+    for name in tot:
+        cols[name] = tot[name].values
+        cols[f"{name}_err"] = np.sqrt(jackknife_covariance(loo[name], occupied=occ).values)
+    cols["npatch"] = total(occ).values
+    return pd.DataFrame(cols, index=pd.Index(sums.cuts, name="cut"))
+
+
+def _paired_params(
+    sums, g_true, correct_selection: bool
+) -> tuple[dict[str, xr.Variable], dict[str, xr.Variable], xr.Variable]:
+    """m, m1, m2, c1, c2 of a paired design (dim ``cut``), their leave-one-patch-out
+    samples (dims ``patch, cut``) and the occupied patches: :func:`paired_mc`'s pieces."""
     if not sums.has_half:
         raise ValueError("paired_mc needs sums with a 'half' dim (from_table(..., half=...))")
     gt = np.asarray(g_true, dtype=np.float64).reshape(2)
     if not np.any(gt != 0):
         raise ValueError(f"g_true must have a nonzero component (got {tuple(gt)})")
     tot, loo = jackknife_shear(sums, correct_selection)
-    occ = occupied(sums)
     true = xr.Variable("shear", gt)
     true_nonzero = xr.Variable("shear", np.where(gt != 0, gt, np.nan))  # m_i NaN if g_i = 0
 
@@ -69,13 +84,7 @@ def paired_mc(sums, g_true, correct_selection: bool = True) -> pd.DataFrame:
         }
 
     with np.errstate(divide="ignore", invalid="ignore"):
-        p_tot, p_loo = params(tot.g), params(loo.g)
-    cols = {}
-    for name in p_tot:
-        cols[name] = p_tot[name].values
-        cols[f"{name}_err"] = np.sqrt(jackknife_covariance(p_loo[name], occupied=occ).values)
-    cols["npatch"] = total(occ).values
-    return pd.DataFrame(cols, index=pd.Index(sums.cuts, name="cut"))
+        return params(tot.g), params(loo.g), occupied(sums)
 
 
 @dataclass(frozen=True)
@@ -191,3 +200,69 @@ def fit_nonlinear(gamma_true, B, B_err) -> NonlinearFit:
     g = np.asarray(gamma_true, dtype=np.float64).ravel()
     fit = weighted_lstsq(np.column_stack([np.ones_like(g), g**2]), B, B_err)
     return NonlinearFit(fit.params, fit.cov, fit.chi2, fit.dof)
+
+
+def nonlinear_jackknife(
+    runs: Sequence[tuple[tuple[float, float], ShearSums]],
+    cut: str,
+    correct_selection: bool = True,
+) -> tuple[NonlinearFit, pd.DataFrame]:
+    """``B(gamma) = m + alpha gamma^2`` from paired runs of the same objects at several
+    shears, with a joint jackknife over their common patches.
+
+    Runs of one seed at different shears hold the same galaxies and the same noise, so
+    their ``m`` are strongly correlated and ``alpha`` is far better known than the
+    independent errors of :func:`fit_nonlinear` say. Here each leave-one-patch-out
+    sample drops patch ``k`` from every run at once and is fitted with the weights of
+    the full sample (1 / sigma_m^2, fixed, so every sample is the same linear estimator);
+    the parameter covariance is the jackknife covariance of the samples' fits, and
+    ``chi2`` uses the jackknife covariance of the ``B`` values.
+
+    Parameters
+    ----------
+    runs : sequence of ((float, float), ShearSums)
+        True shear of the plus half and the paired sums of each run, at least two
+        different ``|g|``; the same patches (same ``npatch``) in every run.
+    cut : str
+        The cut (one of every run's cuts).
+    correct_selection : bool
+        Include the selection response R_S.
+
+    Returns
+    -------
+    (NonlinearFit, pandas.DataFrame)
+        The fit, and per run ``gamma``, ``B``, ``B_err`` (its own jackknife error).
+    """
+    if len(runs) < 2:
+        raise ValueError(f"need runs at two or more shears (got {len(runs)})")
+    npatch = {sums.dataset.sizes["patch"] for _, sums in runs}
+    if len(npatch) != 1:
+        raise ValueError(f"the runs must share their patches (npatch {sorted(npatch)})")
+    gamma, b_tot, b_loo, use = [], [], [], None
+    for g_true, sums in runs:
+        if cut not in sums.cuts:
+            raise ValueError(f"cut {cut!r} is not among a run's cuts {list(sums.cuts)}")
+        tot, loo, occ = _paired_params(sums, g_true, correct_selection)
+        i = list(sums.cuts).index(cut)
+        gamma.append(float(np.hypot(*g_true)))
+        b_tot.append(float(tot["m"].values[i]))
+        b_loo.append(loo["m"].transpose("patch", "cut").values[:, i])
+        occ_i = occ.transpose("patch", "cut").values[:, i]
+        use = occ_i if use is None else use & occ_i
+    g, b, samples = np.array(gamma), np.array(b_tot), np.column_stack(b_loo)[use]
+    if np.unique(g).size < 2:
+        raise ValueError(f"need two or more different |g| (got {sorted(set(gamma))})")
+    k = samples.shape[0]
+    dev = samples - samples.mean(axis=0)
+    cov_b = (k - 1) / k * dev.T @ dev  # jackknife covariance of the B values
+    sigma = np.sqrt(np.diag(cov_b))
+    X = np.column_stack([np.ones_like(g), g**2]) / sigma[:, None]
+    solve = np.linalg.pinv(X) / sigma  # B -> (m, alpha), the same linear map for all
+    params = solve @ b
+    fits = samples @ solve.T
+    dev_p = fits - fits.mean(axis=0)
+    cov = (k - 1) / k * dev_p.T @ dev_p
+    resid = b - np.column_stack([np.ones_like(g), g**2]) @ params
+    chi2 = float(resid @ np.linalg.pinv(cov_b) @ resid)
+    table = pd.DataFrame({"gamma": g, "B": b, "B_err": sigma})
+    return NonlinearFit(params, cov, chi2, g.size - 2), table

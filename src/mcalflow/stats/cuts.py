@@ -29,7 +29,8 @@ import numpy as np
 
 from mcalflow.config import TYPES
 from mcalflow.errors import CutError
-from mcalflow.schema import TYPE_QUANTITIES
+from mcalflow.schema import TYPE_QUANTITIES, catalog_schema
+from mcalflow.stats.table import as_columns
 
 #: label of the empty cut
 NO_CUT = "all"
@@ -95,8 +96,6 @@ class Cut:
         mtype : str
             Metacal type whose per-type quantities are bound.
         """
-        from mcalflow.stats.table import as_columns
-
         cols = as_columns(table)
         if self.tree is None:
             return np.ones(cols.nrows, dtype=bool)
@@ -221,8 +220,6 @@ def check_cuts(cuts, columns: Iterable[str] | None = None) -> list[Cut]:
     """
     parsed = parse_cuts(cuts)
     if columns is None:
-        from mcalflow.schema import catalog_schema
-
         probe = catalog_schema().empty_table()  # the catalog's own column types
     else:
         probe = {name: np.zeros(1, dtype=np.int64 if name.split("_")[0] in _INT_NAMES

@@ -27,6 +27,7 @@ import numpy as np
 import xarray as xr
 
 from mcalflow.config import TYPES
+from mcalflow.flags import FLAG_NAMES
 from mcalflow.stats.coords import add_aligned, cached_coords
 from mcalflow.stats.table import as_columns
 
@@ -144,8 +145,6 @@ class RunReport:
     def flag_counts(self) -> dict:
         """``total``, ``flagged`` (object flags), ``flagged_any_type`` and, for each named bit
         set on some type, the number of objects with it (the run summary's flag counts)."""
-        from mcalflow.flags import FLAG_NAMES
-
         ds = self._ds
         out = {"total": int(ds["nobj"]), "flagged": int(ds["n_flagged"].sel(ftype="object")),
                "flagged_any_type": int(ds["n_flagged"].sel(ftype="any"))}

@@ -28,6 +28,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 from pathlib import Path
 
+import dask
 import numpy as np
 import xarray as xr
 
@@ -233,8 +234,6 @@ class ShearSums:
             if name in ds.coords:
                 ds[name] = ds[name].astype(str)
         if path is None:
-            import dask
-
             # in memory, nothing to schedule; under a distributed client xarray would
             # otherwise ask the scheduler for a write lock named by the BytesIO object
             with dask.config.set(scheduler="synchronous"):
@@ -255,13 +254,13 @@ class ShearSums:
     # --- estimates -------------------------------------------------------------
     def estimate(self, correct_selection: bool = True):
         """Per-cut shear estimate with jackknife errors (see :func:`estimate.estimate`)."""
-        from mcalflow.stats.estimate import estimate
+        from mcalflow.stats.estimate import estimate  # a cycle: estimate imports this module
 
         return estimate(self, correct_selection=correct_selection)
 
     def format_table(self, correct_selection: bool = True) -> str:
         """The estimate table as a printable string (for the CLI)."""
-        from mcalflow.stats.estimate import format_table
+        from mcalflow.stats.estimate import format_table  # a cycle, as in estimate()
 
         return format_table(self.estimate(correct_selection=correct_selection))
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 from collections.abc import Mapping
 
 import numpy as np
+import pyarrow.compute as pc
 
 
 class Columns:
@@ -57,8 +58,6 @@ def as_columns(table) -> Columns:
 def _arrow_to_numpy(col) -> np.ndarray:
     """Arrow (Chunked)Array to numpy; nulls become NaN so they fail every comparison."""
     if col.null_count:
-        import pyarrow.compute as pc
-
         col = pc.cast(col, "float64").fill_null(np.nan)
     return np.asarray(
         col.to_numpy(zero_copy_only=False) if hasattr(col, "buffers") else col.to_numpy()

@@ -1,4 +1,10 @@
-"""measure_batch: a StampBatch in, one catalog row per object out."""
+"""The measurement: a StampBatch in, one catalog row per object out.
+
+:func:`measure_batch` composes the metacal images (:mod:`mcalflow.metacal`) with an
+estimator (:mod:`mcalflow.measure`) into the catalog table (:mod:`mcalflow.schema`). It
+sits above both packages (metacal already imports measure, for the kernels' moments), so
+the import graph stays acyclic.
+"""
 
 from __future__ import annotations
 
