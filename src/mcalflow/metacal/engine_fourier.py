@@ -45,8 +45,9 @@ weights and interpolant ratio tabulated per row like the sets'. Interpolation we
 depend only on the Jacobian and the drawn range and are reused between consecutive
 objects that share them (simulations, coadd cells): the same values either way, so
 batch composition does not change an object's bits. On a real WCS every object has its
-own Jacobian and the tables are rebuilt per object (vectorised: ~0.2 ms/object of the
-0.8 ms k-space kernel on 51x51 stamps).
+own Jacobian and the tables are rebuilt per object (vectorised: about a quarter of the
+k-space kernel on 51x51 stamps with a sheared WCS; the interpolant ratio of the off-lattice
+fixnoise path another fifth).
 
 *Precision.* The forward transforms and the output spectra / inverse transforms are
 single precision (complex64): rounding ~1e-7 relative, 2e-7 of the noise sigma in the
@@ -94,8 +95,10 @@ from mcalflow.stamps import StampBatch
 PAD_FACTOR = 2.0
 #: degree of the per-tap polynomial approximating the kernel (a constant of the kernels)
 POLY_DEGREE = POLY_TERMS - 1
-#: objects per chunk (bounds the memory of the transforms and spectra; 16 measured fastest)
-CHUNK = 16
+#: objects per chunk (bounds the memory of the transforms and spectra, ~10 MB at 64 on
+#: 51x51 stamps); 64 measured 7% (sheared WCS) and 13% (axis-aligned) faster than 16,
+#: as fast as 128 or 256. Results do not depend on it (bitwise)
+CHUNK = 64
 #: minimum output FFT size beyond the stamp (real-space folding margin)
 OUT_MARGIN = 8
 #: alias the kx = -pi term into the Nyquist column (GalSim's Hermitian wrap)

@@ -13,6 +13,18 @@ weights add ~1e-7 relative rounding, the same as the float32 FFTs. Weights are c
 in double and stored in single; the per-point arithmetic (deconvolution, kernel, phases)
 is double.
 
+*Indices.* Grid, table and row reads use unsigned (uint64) indices or flat offsets:
+with a signed index numba emits a negative-index wraparound select per access (the
+value is not known to be >= 0 when it comes from a table), which keeps LLVM from
+vectorising or even schedules the tap loops poorly. Every such index is >= 0 by
+construction (the extended grids make every window lie inside them), so the values
+read are the same. The PSF-only gather of the off-lattice noise path reads a contiguous
+copy of the PSF channel (``_psf_plane``), not lanes 4, 5 of the 8-float nodes (2x faster
+with the unsigned offsets). With the row-wise noise-path arithmetic
+(:func:`_noise_path_offlattice`) the k-space kernel is 1.5x faster on a 51x51 sheared-WCS
+set and 1.4x axis-aligned; axis-aligned results are bitwise unchanged, off-lattice ones
+move by float32 rounding (FMA contraction: 6e-8 of the largest spectrum value).
+
 *Vectorisation.* The kernel is compiled with LLVM's SLP (straight-line) vectoriser on,
 which numba leaves off by default (since numba #8705, over a miscompilation elsewhere):
 :func:`_compile_with_slp` turns it on for this dispatcher's compilations only, under
@@ -116,29 +128,32 @@ def _put_row(out, row, mrow, ix, nout, nyq_sum, z):
 
 
 @nb.njit(cache=True, inline="always")
-def _gather8(g, y0, x0, wxt, wyt, ix, out):
+def _gather8(g, rs, y0, x0, wxt, wyt, ix, out):
     """``out[:] = sum_{r,c} wy[r] wx[c] g[y0 + r, x0 + c, 0:8]``: a node's 8 lanes.
 
-    ``g`` is one float32 grid (re, im of each channel adjacent) and the weights of
-    point ``ix`` are ``wxt[tap, ix]``, ``wyt[tap, ix]`` (row tables). Eight scalar
-    accumulators, summed in source order (SLP makes them one vector).
+    ``g`` is one float32 grid flattened (re, im of each channel adjacent; ``rs`` floats
+    per grid row, uint64) and the weights of point ``ix`` are ``wxt[tap, ix]``,
+    ``wyt[tap, ix]`` (row tables). Eight scalar accumulators, summed in source order
+    (SLP makes them one vector). Flat unsigned offsets: see *Indices* in the module
+    docstring.
     """
     w = KERNEL_WIDTH
     a0 = a1 = a2 = a3 = a4 = a5 = a6 = a7 = np.float32(0.0)
+    base0 = np.uint64(y0) * rs + np.uint64(x0) * np.uint64(NLANE)
     for r in range(w):
         s0 = s1 = s2 = s3 = s4 = s5 = s6 = s7 = np.float32(0.0)
-        yy = y0 + r
+        b = base0 + np.uint64(r) * rs
         for c in range(w):
             wc = wxt[c, ix]
-            xx = x0 + c
-            s0 += wc * g[yy, xx, 0]
-            s1 += wc * g[yy, xx, 1]
-            s2 += wc * g[yy, xx, 2]
-            s3 += wc * g[yy, xx, 3]
-            s4 += wc * g[yy, xx, 4]
-            s5 += wc * g[yy, xx, 5]
-            s6 += wc * g[yy, xx, 6]
-            s7 += wc * g[yy, xx, 7]
+            p = b + np.uint64(NLANE * c)
+            s0 += wc * g[p]
+            s1 += wc * g[p + np.uint64(1)]
+            s2 += wc * g[p + np.uint64(2)]
+            s3 += wc * g[p + np.uint64(3)]
+            s4 += wc * g[p + np.uint64(4)]
+            s5 += wc * g[p + np.uint64(5)]
+            s6 += wc * g[p + np.uint64(6)]
+            s7 += wc * g[p + np.uint64(7)]
         wr = wyt[r, ix]
         a0 += wr * s0
         a1 += wr * s1
@@ -231,6 +246,7 @@ def _uhat_ratio_row(mt, rot_t, ky, lo, hi, dk_out, table, dk, out, jtab, ftab, v
     """
     lim = table.shape[0] - 1
     for ix in range(lo, hi + 1):
+        ui = np.uint64(ix)
         kx = ix * dk_out
         qx = mt[0, 0] * kx + mt[0, 1] * ky
         qy = mt[1, 0] * kx + mt[1, 1] * ky
@@ -242,18 +258,21 @@ def _uhat_ratio_row(mt, rot_t, ky, lo, hi, dk_out, table, dk, out, jtab, ftab, v
             inside = u < lim
             us = u if inside else 0.0
             j = int(us)
-            jtab[c, ix] = j
-            ftab[c, ix] = (us - j) if inside else np.nan  # NaN: beyond the table
+            jtab[np.uint64(c), ui] = j
+            ftab[np.uint64(c), ui] = (us - j) if inside else np.nan  # NaN: beyond the table
     for c in range(4):
+        uc = np.uint64(c)
         for ix in range(lo, hi + 1):
-            j = jtab[c, ix]
-            f = ftab[c, ix]
-            v = table[j] * (1.0 - f) + table[j + 1] * f
-            vtab[c, ix] = v if f == f else 0.0
+            ui = np.uint64(ix)
+            j = np.uint64(jtab[uc, ui])
+            f = ftab[uc, ui]
+            v = table[j] * (1.0 - f) + table[j + np.uint64(1)] * f
+            vtab[uc, ui] = v if f == f else 0.0
     for ix in range(lo, hi + 1):
-        num = vtab[0, ix] * vtab[1, ix]
-        dd = vtab[2, ix] * vtab[3, ix]
-        out[ix] = num / dd if dd != 0.0 else np.nan
+        ui = np.uint64(ix)
+        num = vtab[np.uint64(0), ui] * vtab[np.uint64(1), ui]
+        dd = vtab[np.uint64(2), ui] * vtab[np.uint64(3), ui]
+        out[ui] = num / dd if dd != 0.0 else np.nan
 
 
 @nb.njit(cache=True, inline="always")
@@ -273,18 +292,20 @@ def _two_pass(grid, h, hmax, tab_x, tab_y, tab_x0, tab_y0, xrows, vals):
         yhi = max(yhi, tab_y0[iy])
     for yy in range(ylo, yhi + w):
         for ix in range(h + 1):
-            x0 = tab_x0[ix]
+            x0 = np.uint64(tab_x0[ix])
+            uy = np.uint64(yy)
             s0 = s1 = s2 = s3 = s4 = s5 = s6 = s7 = np.float32(0.0)
             for c in range(w):
                 wc = tab_x[ix, c]
-                s0 += wc * grid[yy, x0 + c, 0]
-                s1 += wc * grid[yy, x0 + c, 1]
-                s2 += wc * grid[yy, x0 + c, 2]
-                s3 += wc * grid[yy, x0 + c, 3]
-                s4 += wc * grid[yy, x0 + c, 4]
-                s5 += wc * grid[yy, x0 + c, 5]
-                s6 += wc * grid[yy, x0 + c, 6]
-                s7 += wc * grid[yy, x0 + c, 7]
+                xx = x0 + np.uint64(c)
+                s0 += wc * grid[uy, xx, np.uint64(0)]
+                s1 += wc * grid[uy, xx, np.uint64(1)]
+                s2 += wc * grid[uy, xx, np.uint64(2)]
+                s3 += wc * grid[uy, xx, np.uint64(3)]
+                s4 += wc * grid[uy, xx, np.uint64(4)]
+                s5 += wc * grid[uy, xx, np.uint64(5)]
+                s6 += wc * grid[uy, xx, np.uint64(6)]
+                s7 += wc * grid[uy, xx, np.uint64(7)]
             xrows[yy, ix, 0] = s0
             xrows[yy, ix, 1] = s1
             xrows[yy, ix, 2] = s2
@@ -299,15 +320,16 @@ def _two_pass(grid, h, hmax, tab_x, tab_y, tab_x0, tab_y0, xrows, vals):
             s0 = s1 = s2 = s3 = s4 = s5 = s6 = s7 = np.float32(0.0)
             for r in range(w):
                 wr = tab_y[iy, r]
-                yr = y0 + r
-                s0 += wr * xrows[yr, ix, 0]
-                s1 += wr * xrows[yr, ix, 1]
-                s2 += wr * xrows[yr, ix, 2]
-                s3 += wr * xrows[yr, ix, 3]
-                s4 += wr * xrows[yr, ix, 4]
-                s5 += wr * xrows[yr, ix, 5]
-                s6 += wr * xrows[yr, ix, 6]
-                s7 += wr * xrows[yr, ix, 7]
+                yr = np.uint64(y0) + np.uint64(r)
+                ux = np.uint64(ix)
+                s0 += wr * xrows[yr, ux, np.uint64(0)]
+                s1 += wr * xrows[yr, ux, np.uint64(1)]
+                s2 += wr * xrows[yr, ux, np.uint64(2)]
+                s3 += wr * xrows[yr, ux, np.uint64(3)]
+                s4 += wr * xrows[yr, ux, np.uint64(4)]
+                s5 += wr * xrows[yr, ux, np.uint64(5)]
+                s6 += wr * xrows[yr, ux, np.uint64(6)]
+                s7 += wr * xrows[yr, ux, np.uint64(7)]
             vals[iy, ix, 0] = s0
             vals[iy, ix, 1] = s1
             vals[iy, ix, 2] = s2
@@ -499,6 +521,9 @@ def metacal_spectra(grids, sets, geometry, drawing, out, bad):
     dk_out = 2.0 * np.pi / nout
     inv_d = 1.0 / dgrid
     grid = np.zeros((ey_n, ex_n, NLANE), np.float32)  # lanes 6, 7 stay zero
+    gflat = grid.reshape(-1)
+    grs = np.uint64(ex_n * NLANE)
+    pgrid = np.zeros((ey_n, 2 * ex_n), np.float32)
     span = 2 * (oy + ox) + 2
     wrap = np.empty(2 * span + 1, np.int64)  # v mod npad without integer division
     for v in range(-span, span + 1):
@@ -533,9 +558,12 @@ def metacal_spectra(grids, sets, geometry, drawing, out, bad):
     ujtab = np.empty((4, hmax + 1), np.int64)
     uftab = np.empty((4, hmax + 1))
     uvtab = np.empty((4, hmax + 1))
+    erow = np.empty(hmax + 1, np.complex128)
     for i in range(half.shape[0]):
         _extend(img[i], noise[i] if has_noise else img[i], psf[psf_index[i]], has_noise,
                 npad, oy, ox, wrap, span, grid)
+        if has_noise and not fused[i]:
+            _psf_plane(grid, pgrid)
         h = half[i]
         new_weights = i == 0 or not same_geometry[i]
         kmax2 = maxk2[i]
@@ -582,7 +610,7 @@ def metacal_spectra(grids, sets, geometry, drawing, out, bad):
                 # path reads this set at rotated points
                 lo, hi = (0, h) if fused[i] else (rlo[s, iy], rhi[s, iy])
                 for ix in range(lo, hi + 1):
-                    _gather8(grid, ry0[s, iy, ix], rx0[s, iy, ix], rwx[s, iy], rwy[s, iy],
+                    _gather8(gflat, grs, ry0[s, iy, ix], rx0[s, iy, ix], rwx[s, iy], rwy[s, iy],
                              ix, vals[s, iy, ix])
         # pass 2: deconvolve, reconvolve, centre, accumulate
         for s in range(nsets):
@@ -613,9 +641,9 @@ def metacal_spectra(grids, sets, geometry, drawing, out, bad):
                         nyq_sum)
                 else:
                     nbad = _noise_path_offlattice(
-                        vals[s], grid, ex0[s, iy], ey0[s, iy], ewx[s, iy], ewy[s, iy],
+                        vals[s], pgrid, ex0[s, iy], ey0[s, iy], ewx[s, iy], ewy[s, iy],
                         uratio[s, iy], use_uhat[i], kern[i], ph_n_x[i, s], ph_n_y[i, s, iy],
-                        out[tn, i], iy, row, mrow, lo, hi, nout, nyq_sum)
+                        out[tn, i], iy, row, mrow, lo, hi, nout, nyq_sum, erow)
                 if nbad:
                     bad[i] = True
 
@@ -699,11 +727,15 @@ def _image_path(vals, kern, phx, phy, out, iy, row, mrow, lo, hi, nout, nyq_sum)
     """
     nbad = 0
     top = min(hi, nout // 2 - 1)
+    uy = np.uint64(iy)
+    ur = np.uint64(row)
     for ix in range(lo, top + 1):
-        z, den = _path_value(vals[iy, ix, 0], vals[iy, ix, 1], vals[iy, ix, 4],
-                             vals[iy, ix, 5], kern[iy, ix], phx[ix], phy)
+        u = np.uint64(ix)
+        z, den = _path_value(vals[uy, u, np.uint64(0)], vals[uy, u, np.uint64(1)],
+                             vals[uy, u, np.uint64(4)], vals[uy, u, np.uint64(5)], kern[uy, u],
+                             phx[u], phy)
         nbad += den == 0.0
-        out[row, ix] += z
+        out[ur, u] += z
     for ix in range(max(lo, top + 1), hi + 1):
         z, den = _path_value(vals[iy, ix, 0], vals[iy, ix, 1], vals[iy, ix, 4],
                              vals[iy, ix, 5], kern[iy, ix], phx[ix], phy)
@@ -729,28 +761,44 @@ def _noise_path_lattice(vals, vals_e, rot, kern, phx, phy, out, iy, jy, hmax, ro
         else:  # Hermitian symmetry: E(-p) = conj(E(p))
             er = vals_e[hmax - ey, -ex, 4]
             ei = -vals_e[hmax - ey, -ex, 5]
-        z, den = _path_value(vals[iy, ix, 2], vals[iy, ix, 3], er, ei, kern[iy, ix], phx[ix],
-                             phy)
+        u = np.uint64(ix)
+        uy = np.uint64(iy)
+        z, den = _path_value(vals[uy, u, np.uint64(2)], vals[uy, u, np.uint64(3)], er, ei,
+                             kern[uy, u], phx[u], phy)
         nbad += den == 0.0
         if ix <= top:
-            out[row, ix] += z
+            out[np.uint64(row), u] += z
         elif den != 0.0:
             _put_row(out, row, mrow, ix, nout, nyq_sum, z)
     return nbad
 
 
 @nb.njit(cache=True, inline="always")
+def _psf_plane(grid, pg):
+    """Lanes 4, 5 (the PSF) of the interleaved grid as one contiguous (re, im) plane, for
+    the PSF-only gather (a 6 x 6 window is then 6 runs of 12 floats, not 36 pairs
+    strided by the 8-float nodes)."""
+    for ey in range(grid.shape[0]):
+        for ex in range(grid.shape[1]):
+            pg[ey, 2 * ex] = grid[ey, ex, 4]
+            pg[ey, 2 * ex + 1] = grid[ey, ex, 5]
+
+
+@nb.njit(cache=True, inline="always")
 def _gather_psf(g, y0, x0, wxt, wyt, ix):
-    """The PSF channel (lanes 4, 5) alone at point ``ix`` of a row table."""
+    """The PSF alone at point ``ix`` of a row table, from the contiguous PSF plane ``g``
+    (``(ey_n, 2 ex_n)`` float32, re and im adjacent: :func:`_psf_plane`); the sums of
+    the former lanes-4, 5 gather in the same order."""
     w = KERNEL_WIDTH
     a0 = a1 = np.float32(0.0)
+    b = np.uint64(2) * np.uint64(x0)
     for r in range(w):
         s0 = s1 = np.float32(0.0)
-        yy = y0 + r
+        yy = np.uint64(y0) + np.uint64(r)
         for c in range(w):
             wc = wxt[c, ix]
-            s0 += wc * g[yy, x0 + c, 4]
-            s1 += wc * g[yy, x0 + c, 5]
+            s0 += wc * g[yy, b + np.uint64(2 * c)]
+            s1 += wc * g[yy, b + np.uint64(2 * c + 1)]
         wr = wyt[r, ix]
         a0 += wr * s0
         a1 += wr * s1
@@ -759,15 +807,35 @@ def _gather_psf(g, y0, x0, wxt, wyt, ix):
 
 @nb.njit(cache=True, inline="always")
 def _noise_path_offlattice(vals, grid, ex0, ey0, ewx, ewy, uratio, use_uhat, kern, phx, phy,
-                           out, iy, row, mrow, lo, hi, nout, nyq_sum):
+                           out, iy, row, mrow, lo, hi, nout, nyq_sum, erow):
     """``C conj(E) / |E|^2 K`` on one row, ``E = B(Q^T q)`` a second gather.
 
     The gather's weights (``ex0``, ``ey0``, ``ewx``, ``ewy``) and the interpolant ratio
-    ``uratio`` (NaN: vanishing denominator) are the row's tables.
+    ``uratio`` (NaN: vanishing denominator) are the row's tables; ``erow`` (complex,
+    > hi) is scratch. The row's gathers come first, then the arithmetic as a
+    branch-free loop below Nyquist (like :func:`_image_path`: a vanishing ``E`` or
+    ratio is counted, and the object is zeroed by the caller) and the wrapping columns.
     """
     nbad = 0
     for ix in range(lo, hi + 1):
-        e = _gather_psf(grid, ey0[ix], ex0[ix], ewx, ewy, ix)
+        erow[ix] = _gather_psf(grid, ey0[ix], ex0[ix], ewx, ewy, ix)
+    top = min(hi, nout // 2 - 1)
+    uy = np.uint64(iy)
+    ur = np.uint64(row)
+    for ix in range(lo, top + 1):
+        u = np.uint64(ix)
+        e = erow[u]
+        den = e.real * e.real + e.imag * e.imag
+        z = e.conjugate() * (1.0 / den) * kern[uy, u]
+        nbad += den == 0.0
+        if use_uhat:
+            ratio = uratio[u]
+            nbad += ratio != ratio
+            z *= ratio
+        c = complex(vals[uy, u, np.uint64(2)], vals[uy, u, np.uint64(3)])
+        out[ur, u] += c * z * phx[u] * phy
+    for ix in range(max(lo, top + 1), hi + 1):
+        e = erow[ix]
         den = e.real * e.real + e.imag * e.imag
         if den == 0.0:
             nbad += 1
@@ -798,18 +866,20 @@ def _extend(img, noise, psf, has_noise, npad, oy, ox, wrap, span, out):
         my = ey - oy
         for ex in range(out.shape[1]):
             mx = ex - ox
-            tx = wrap[mx + span]
-            ty = wrap[my + span]
+            tx = wrap[np.uint64(mx + span)]
+            ty = wrap[np.uint64(my + span)]
             if tx <= nh:
-                zi = img[ty, tx]
-                zn = noise[ty, tx]
-                zp = psf[ty, tx]
+                uy = np.uint64(ty)
+                ux = np.uint64(tx)
+                zi = img[uy, ux]
+                zn = noise[uy, ux]
+                zp = psf[uy, ux]
             else:
-                ty = wrap[span - ty]
-                tx = npad - tx
-                zi = img[ty, tx].conjugate()
-                zn = noise[ty, tx].conjugate()
-                zp = psf[ty, tx].conjugate()
+                uy = np.uint64(wrap[np.uint64(span - ty)])
+                ux = np.uint64(npad - tx)
+                zi = img[uy, ux].conjugate()
+                zn = noise[uy, ux].conjugate()
+                zp = psf[uy, ux].conjugate()
             out[ey, ex, 0] = zi.real
             out[ey, ex, 1] = zi.imag
             if has_noise:
