@@ -19,7 +19,9 @@ driver's seconds, the layout-check wave's seconds, and the driver's peak RSS.
 (the inputs are symbolic links to one tiled MEDS file of 1e4 objects, so disk stays
 small; ids repeat across links, which the pipeline does not mind) against the engine
 alone (``measure_batch`` in this process, one core) in the same run: objects/s,
-efficiency = rate / (2 x engine rate), driver peak RSS, tasks, and the CPU seconds per
+efficiency = rate / (2 x engine rate), and against two engine processes run at once
+(what two cores of this machine give together, which on a virtual machine can be less
+than twice one), driver peak RSS, tasks, and the CPU seconds per
 object of the workers and of the driver against the engine's (CPU efficiency = engine
 CPU / (workers + driver CPU) per object: what the pipeline costs beyond measuring,
 readable on a shared machine where wall-clock rates are not). Each finished row is
@@ -216,6 +218,19 @@ def engine_rate(path: str, n: int = 1000, batch: int = 500, repeats: int = 3) ->
     return n / best, 1e3 * best_cpu / n
 
 
+def concurrent_engine_rate(path: str, procs: int = 2) -> float:
+    """Objects/s of ``procs`` processes running :func:`engine_rate` at the same time, each
+    on its own core: what the machine's cores give together (on a virtual machine two
+    vCPUs need not run two processes at twice the speed of one)."""
+    code = (f"import sys, json; sys.path.insert(0, {HERE!r}); import bench_scale as b; "
+            f"print(json.dumps(b.engine_rate({path!r}, n=2000, repeats=3)))")
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1"}
+    children = [subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE,
+                                 text=True, env=env) for _ in range(procs)]
+    rates = [json.loads(c.communicate()[0].strip().splitlines()[-1])[0] for c in children]
+    return float(sum(rates))
+
+
 def throughput_table(max_n: float, work: str, results: str) -> None:
     sys.path.insert(0, HERE)
     from bench_pipeline import make_meds
@@ -239,12 +254,14 @@ def throughput_table(max_n: float, work: str, results: str) -> None:
             if not os.path.exists(link):
                 os.symlink(base, link)
         single, single_cpu = engine_rate(base)
+        pair = concurrent_engine_rate(base)
         code = f"import sys, json; sys.path.insert(0, {HERE!r}); import bench_scale as b; " \
                f"print(json.dumps(b._throughput_child({n_links}, {work!r})))"
         out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                              check=True).stdout
         row = json.loads(out.strip().splitlines()[-1])
         row.update(engine_rate=single, efficiency=row["rate"] / (2 * single),
+                   engine_pair_rate=pair, pair_efficiency=row["rate"] / pair,
                    engine_cpu_ms=single_cpu,
                    cpu_efficiency=single_cpu / (row["worker_cpu_ms"] + row["driver_cpu_ms"]))
         with open(results, "a") as fh:
@@ -253,13 +270,15 @@ def throughput_table(max_n: float, work: str, results: str) -> None:
 
 
 def _fmt_tp(r: dict) -> str:
+    pair = (f"  two engines at once {r['engine_pair_rate']:6.0f} obj/s (efficiency against "
+            f"them {r['pair_efficiency']:.2f})" if "engine_pair_rate" in r else "")
     cpu = (f"  CPU ms/object: workers {r['worker_cpu_ms']:.3f} driver {r['driver_cpu_ms']:.3f} "
            f"engine {r['engine_cpu_ms']:.3f} (CPU efficiency {r['cpu_efficiency']:.2f})"
            if "cpu_efficiency" in r else "")
     return (f"{r['objects']:>9.0e} objects {r['tasks']:>5} tasks  {r['seconds']:8.1f} s  "
             f"{r['rate']:7.0f} obj/s  engine alone {r['engine_rate']:6.0f} obj/s/core  "
             f"efficiency {r['efficiency']:.2f}  driver peak RSS {r['peak_rss_mb']:6.0f} MB"
-            + cpu)
+            + pair + cpu)
 
 
 def main() -> None:
