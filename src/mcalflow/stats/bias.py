@@ -13,6 +13,7 @@ import numpy as np
 import pandas as pd
 import xarray as xr
 
+from mcalflow.stats.estimate import jackknife_cov
 from mcalflow.stats.shear import (
     jackknife_covariance,
     jackknife_shear,
@@ -252,16 +253,12 @@ def nonlinear_jackknife(
     g, b, samples = np.array(gamma), np.array(b_tot), np.column_stack(b_loo)[use]
     if np.unique(g).size < 2:
         raise ValueError(f"need two or more different |g| (got {sorted(set(gamma))})")
-    k = samples.shape[0]
-    dev = samples - samples.mean(axis=0)
-    cov_b = (k - 1) / k * dev.T @ dev  # jackknife covariance of the B values
+    cov_b = jackknife_cov(samples)  # of the B values
     sigma = np.sqrt(np.diag(cov_b))
     X = np.column_stack([np.ones_like(g), g**2]) / sigma[:, None]
     solve = np.linalg.pinv(X) / sigma  # B -> (m, alpha), the same linear map for all
     params = solve @ b
-    fits = samples @ solve.T
-    dev_p = fits - fits.mean(axis=0)
-    cov = (k - 1) / k * dev_p.T @ dev_p
+    cov = jackknife_cov(samples @ solve.T)
     resid = b - np.column_stack([np.ones_like(g), g**2]) @ params
     chi2 = float(resid @ np.linalg.pinv(cov_b) @ resid)
     table = pd.DataFrame({"gamma": g, "B": b, "B_err": sigma})
