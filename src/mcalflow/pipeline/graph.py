@@ -2,7 +2,8 @@
 
 Pure functions only. The planner describes each input once (:class:`InputPlan`) and
 cuts the survey into at most :data:`MAX_TASKS` tasks (:func:`plan_tasks`), each a
-contiguous run of parts; nothing on the driver is per part or per object. A worker
+contiguous run of parts (for the members of a paired design, of object ranges: range
+``k`` of every member together); nothing on the driver is per part or per object. A worker
 expands its task into parts (:func:`task_parts`), measures each (:func:`run_part`), writes
 it and returns the sums; :func:`build_graph` wires the tasks into a ``dask.bag``
 reduction to one :class:`Totals`.
