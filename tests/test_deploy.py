@@ -20,11 +20,12 @@ import shutil
 import subprocess
 from pathlib import Path
 
+import dask
 import pytest
 import yaml
 
 from mcalflow.cli import build_parser
-from mcalflow.pipeline.cluster import WORKER_MALLOC_ENV, cluster_options
+from mcalflow.pipeline.cluster import HOUSEKEEPING, WORKER_MALLOC_ENV, cluster_options
 
 DEPLOY = Path(__file__).resolve().parents[1] / "deploy"
 K8S = DEPLOY / "k8s"
@@ -248,6 +249,13 @@ def _tls_files(tmp_path: Path, args: list[str]) -> list[str]:
     return [a.replace(TLS_DIR, str(tmp_path)) for a in args]
 
 
+def _dask_config(env: dict[str, str], keys) -> dict:
+    """The values of Dask configuration ``keys`` that ``env`` gives a process."""
+    merged = dask.config.update(copy.deepcopy(dask.config.config), dask.config.collect_env(
+        {k: v for k, v in env.items() if k.startswith("DASK_")}))
+    return {k: dask.config.get(k, config=merged) for k in keys}
+
+
 def _pre_spawn(env: dict[str, str]) -> dict:
     return ast.literal_eval(env[PRE_SPAWN])
 
@@ -314,6 +322,7 @@ def test_workers_reach_their_scheduler_with_tls_and_malloc_settings(name, tmp_pa
     environ = _pre_spawn(env)
     assert {k: environ[k] for k in WORKER_MALLOC_ENV} == WORKER_MALLOC_ENV
     assert env["DASK_DISTRIBUTED__COMM__REQUIRE_ENCRYPTION"] == "True"
+    assert _dask_config(env, HOUSEKEEPING) == HOUSEKEEPING
     resources = container["resources"]
     assert resources["requests"] == resources["limits"] == {"cpu": "1", "memory": "2Gi"}
     assert params["memory_limit"] == "2GiB"  # the nanny acts before the OOM killer
@@ -423,6 +432,8 @@ def test_dask_chart_values_match_the_manifests():
     assert env[PRE_SPAWN]["value"] == _env_list(worker["env"])[PRE_SPAWN]["value"]
     assert {k: v for k, v in ast.literal_eval(env[PRE_SPAWN]["value"]).items()
             if k in WORKER_MALLOC_ENV} == WORKER_MALLOC_ENV
+    assert _dask_config({k: e["value"] for k, e in env.items() if "value" in e},
+                        HOUSEKEEPING) == HOUSEKEEPING
     assert values["worker"]["threads_per_worker"] == 1
     assert values["scheduler"]["serviceType"] == "ClusterIP"
     assert values["scheduler"]["extraArgs"] == ["--protocol", "tls"]
@@ -557,3 +568,5 @@ def test_sbatch_script_sets_the_same_malloc_environment():
     config = yaml.safe_load(script.split("<<'YAML'\n", 1)[1].split("\nYAML\n", 1)[0])
     environ = config["distributed"]["nanny"]["pre-spawn-environ"]
     assert {k: environ[k] for k in WORKER_MALLOC_ENV} == WORKER_MALLOC_ENV
+    # and the LocalCluster's slowed housekeeping
+    assert {k: dask.config.get(k, config=config) for k in HOUSEKEEPING} == HOUSEKEEPING

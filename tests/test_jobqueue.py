@@ -24,7 +24,12 @@ import dask
 import pytest
 
 from mcalflow.cli import build_parser, main
-from mcalflow.pipeline.cluster import WORKER_MALLOC_ENV, ClusterConfigError, cluster_options
+from mcalflow.pipeline.cluster import (
+    HOUSEKEEPING,
+    WORKER_MALLOC_ENV,
+    ClusterConfigError,
+    cluster_options,
+)
 
 pytest.importorskip("dask_jobqueue")
 
@@ -68,6 +73,19 @@ def _pre_spawn_environ(script: str) -> dict:
     raise AssertionError("no pre-spawn-environ export in the job script")
 
 
+def _exported_config(script: str, keys) -> dict:
+    """The values of Dask configuration ``keys`` that the script's exports give a worker
+    whose environment sets none of them (``${VAR:-default}`` taken as the default)."""
+    exports = {}
+    for line in script.splitlines():
+        if line.startswith("export DASK_") and "PRE_SPAWN" not in line:
+            name, value = shlex.split(line)[1].split("=", 1)
+            exports[name] = value.split(":-", 1)[1].rstrip("}") if ":-" in value else value
+    merged = dask.config.update(copy.deepcopy(dask.config.config),
+                                dask.config.collect_env(exports))
+    return {k: dask.config.get(k, config=merged) for k in keys}
+
+
 def _worker_command(script: str) -> list[str]:
     [line] = [ln for ln in script.splitlines() if "distributed.cli.dask_worker" in ln]
     return shlex.split(line)
@@ -94,6 +112,7 @@ def test_shipped_yaml_job_script(path):
     for name, value in WORKER_MALLOC_ENV.items():
         assert environ[name] == value
     assert environ["OMP_NUM_THREADS"] == 1
+    assert _exported_config(script, HOUSEKEEPING) == HOUSEKEEPING
     if path == SLURM_YAML:
         assert "#SBATCH --cpus-per-task=32" in script
         assert "#SBATCH --mem=60G" in script

@@ -309,3 +309,26 @@ def test_local_workers_keep_freed_memory():
         env = client.run(lambda: {k: os.environ.get(k) for k in WORKER_MALLOC_ENV})
     (worker_env,) = env.values()
     assert worker_env == {k: str(v) for k, v in WORKER_MALLOC_ENV.items()}
+
+
+def test_local_cluster_slows_dask_housekeeping(monkeypatch):
+    """The workers run without the statistical profiler and with slow ticks (19% of a
+    core idle otherwise), unless the user's Dask configuration says otherwise."""
+    import dask
+
+    from mcalflow.pipeline.cluster import HOUSEKEEPING, housekeeping_config
+
+    with dask_client(workers=1, quiet=True) as client:
+        (seen,) = client.run(lambda: {k: dask.config.get(k) for k in HOUSEKEEPING}).values()
+        ticks = client.run_on_scheduler(lambda dask_scheduler: dask_scheduler._tick_interval)
+    assert seen == HOUSEKEEPING and HOUSEKEEPING["distributed.worker.profile.enabled"] is False
+    assert ticks == 1.0  # seconds: the scheduler's event loop was made with it too
+    with dask.config.set({"distributed.admin.tick.interval": "50ms"}):
+        assert set(housekeeping_config()) == set(HOUSEKEEPING) - {"distributed.admin.tick.interval"}
+        with dask_client(workers=1, quiet=True) as client:
+            (seen,) = client.run(lambda: {k: dask.config.get(k) for k in HOUSEKEEPING}).values()
+    assert seen["distributed.admin.tick.interval"] == "50ms"
+    assert seen["distributed.worker.profile.enabled"] is False
+    # a variable that asks for the default (to profile a run) counts as asked
+    monkeypatch.setenv("DASK_DISTRIBUTED__WORKER__PROFILE__ENABLED", "True")
+    assert "distributed.worker.profile.enabled" not in housekeeping_config()

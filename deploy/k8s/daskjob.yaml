@@ -250,6 +250,17 @@ spec:
                 # given to the nanny, which would otherwise override MALLOC_TRIM_THRESHOLD_
                 - name: DASK_DISTRIBUTED__NANNY__PRE_SPAWN_ENVIRON
                   value: "{'MALLOC_TRIM_THRESHOLD_': 268435456, 'MALLOC_MMAP_THRESHOLD_': 33554432, 'OMP_NUM_THREADS': 1, 'MKL_NUM_THREADS': 1, 'OPENBLAS_NUM_THREADS': 1}"
+                # Dask's housekeeping slowed for long single-threaded tasks: no statistical
+                # profiler, a 1 s event-loop tick (~5% of each worker's core otherwise;
+                # mcalflow.pipeline.cluster.HOUSEKEEPING)
+                - name: DASK_DISTRIBUTED__WORKER__PROFILE__ENABLED
+                  value: "False"
+                - name: DASK_DISTRIBUTED__ADMIN__TICK__INTERVAL
+                  value: "1s"
+                - name: DASK_DISTRIBUTED__ADMIN__SYSTEM_MONITOR__INTERVAL
+                  value: "5s"
+                - name: DASK_DISTRIBUTED__WORKER__MEMORY__MONITOR_INTERVAL
+                  value: "1s"
               resources:
                 requests:
                   cpu: "1"

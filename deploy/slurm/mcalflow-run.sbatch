@@ -24,11 +24,23 @@ rm -f "$sched"
 
 # workers keep freed heap memory (dask's nanny would trim it at 64 KiB, and every batch
 # would page-fault its temporaries in again: ~30% slower; see
-# mcalflow.pipeline.cluster.WORKER_MALLOC_ENV)
+# mcalflow.pipeline.cluster.WORKER_MALLOC_ENV), and Dask's housekeeping is slowed for
+# long single-threaded tasks (no statistical profiler, a 1 s event loop tick: ~5% of
+# each worker's core otherwise; mcalflow.pipeline.cluster.HOUSEKEEPING)
 export DASK_CONFIG="$out/dask-config"
 mkdir -p "$DASK_CONFIG"
 cat > "$DASK_CONFIG/mcalflow-workers.yaml" <<'YAML'
 distributed:
+  admin:
+    tick:
+      interval: 1s
+    system-monitor:
+      interval: 5s
+  worker:
+    profile:
+      enabled: false
+    memory:
+      monitor-interval: 1s
   nanny:
     pre-spawn-environ:
       MALLOC_TRIM_THRESHOLD_: 268435456

@@ -43,6 +43,20 @@ WORKER_MALLOC_ENV = {"MALLOC_TRIM_THRESHOLD_": 2**28, "MALLOC_MMAP_THRESHOLD_": 
 #: of imports happens while the driver plans, not in each worker's first task
 WORKER_PRELOAD = "mcalflow.pipeline.preload"
 
+#: Dask's housekeeping, slowed for long single-threaded tasks. Idle, a LocalCluster(2) with
+#: Dask's defaults spends 19% of a core (scheduler and nannies 8.6%, the two workers 10.8%:
+#: the statistical profiler samples every 10 ms, the event loop ticks every 20 ms, the
+#: system monitor polls psutil twice a second, the nannies' memory monitor ten times);
+#: with these, 2.2%. The cost is the dashboard's Profile page (empty) and coarser
+#: system plots. A value the user's Dask configuration changes is kept
+#: (:func:`housekeeping_config`).
+HOUSEKEEPING = {
+    "distributed.worker.profile.enabled": False,
+    "distributed.admin.tick.interval": "1s",
+    "distributed.admin.system-monitor.interval": "5s",
+    "distributed.worker.memory.monitor-interval": "1s",
+}
+
 #: host of every LocalCluster listener (scheduler, workers, nannies, dashboard)
 LOOPBACK_HOST = "127.0.0.1"
 #: dashboard of the LocalCluster: loopback, a free port. Dask's usual ":0" binds every
@@ -382,7 +396,8 @@ def dask_client(
         logging.getLogger("distributed").setLevel(logging.WARNING)
         environ = {**dask.config.get("distributed.nanny.pre-spawn-environ", {}),
                    **WORKER_MALLOC_ENV}
-        with dask.config.set({"distributed.nanny.pre-spawn-environ": environ}):
+        with dask.config.set({**housekeeping_config(),
+                              "distributed.nanny.pre-spawn-environ": environ}):
             # host= puts the scheduler, nannies and workers (and their HTTP servers) on
             # loopback; the dashboard has its own address
             cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
@@ -397,6 +412,35 @@ def dask_client(
         client.close()
         if cluster is not None:
             cluster.close()
+
+
+def housekeeping_config() -> dict[str, Any]:
+    """The entries of :data:`HOUSEKEEPING` that the user's Dask configuration leaves alone.
+
+    A key set in a Dask YAML file or a ``DASK_*`` variable (even to distributed's
+    default), or changed with ``dask.config.set``, keeps the user's value.
+
+    Returns
+    -------
+    dict
+        Dotted keys and values for ``dask.config.set``.
+    """
+    import dask
+    import distributed  # noqa: F401 - registers distributed's defaults
+
+    defaults = dask.config.merge(*dask.config.defaults)
+    files_and_env = dask.config.collect()  # the YAML files and DASK_* variables only
+    missing = object()
+    return {key: value for key, value in HOUSEKEEPING.items()
+            if dask.config.get(key, missing, config=files_and_env) is missing
+            and dask.config.get(key, None) == dask.config.get(key, None, config=defaults)}
+
+
+def housekeeping_environ() -> dict[str, str]:
+    """:data:`HOUSEKEEPING` as ``DASK_*`` environment variables, for worker processes
+    started by a batch system (they read Dask's configuration from the environment)."""
+    return {"DASK_" + key.upper().replace(".", "__").replace("-", "_"): str(value)
+            for key, value in HOUSEKEEPING.items()}
 
 
 def announce(client: Client) -> None:

@@ -26,7 +26,9 @@ the keyword arguments, unless the file sets it:
 - the worker malloc settings of :data:`mcalflow.pipeline.cluster.WORKER_MALLOC_ENV`
   (and one BLAS/OpenMP thread), exported at the top of every job script as Dask's
   ``distributed.nanny.pre-spawn-environ`` (an exported ``MALLOC_TRIM_THRESHOLD_`` alone
-  would be overridden by the nanny's own setting).
+  would be overridden by the nanny's own setting), and Dask's slowed housekeeping
+  (:data:`mcalflow.pipeline.cluster.HOUSEKEEPING`: no statistical profiler, a 1 s event
+  loop tick) as ``DASK_*`` variables, unless the job's environment sets them.
 - TLS (``tls: true``): ``distributed.Security.temporary()`` makes a CA and a
   certificate in memory for this cluster only (the CA key never touches a disk); the
   workers' copies are written, mode 0600, to ``shared_temp_directory`` (default
@@ -64,6 +66,7 @@ from mcalflow.pipeline.cluster import (
     WORKER_MALLOC_ENV,
     ClusterConfigError,
     dashboard_warning,
+    housekeeping_environ,
 )
 
 if TYPE_CHECKING:
@@ -242,15 +245,19 @@ def _threads(path: str, kwargs: dict[str, Any]) -> None:
 
 
 def _worker_prologue(kwargs: dict[str, Any]) -> None:
-    """Export the workers' malloc and thread settings first in every job script."""
+    """Export the workers' malloc and thread settings and Dask's slowed housekeeping
+    (:data:`mcalflow.pipeline.cluster.HOUSEKEEPING`) first in every job script."""
     prologue = kwargs.get("job_script_prologue") or []
     if isinstance(prologue, str) or not isinstance(prologue, list):
         prologue = [prologue]
     environ = {**WORKER_THREAD_ENV, **WORKER_MALLOC_ENV}
     # Dask reads DASK_* values with ast.literal_eval, so a dict keeps the upper-case names
     value = "{" + ", ".join(f"'{k}': {v}" for k, v in environ.items()) + "}"
+    # ${VAR:-...}: a value the site already exports wins, as on a LocalCluster
+    housekeeping = [f'export {k}="${{{k}:-{v}}}"' for k, v in housekeeping_environ().items()]
     kwargs["job_script_prologue"] = [
-        f'export DASK_DISTRIBUTED__NANNY__PRE_SPAWN_ENVIRON="{value}"', *map(str, prologue)]
+        f'export DASK_DISTRIBUTED__NANNY__PRE_SPAWN_ENVIRON="{value}"', *housekeeping,
+        *map(str, prologue)]
 
 
 def _http_defaults(path: str, kwargs: dict[str, Any], warnings: list[str]) -> None:
