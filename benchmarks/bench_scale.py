@@ -18,7 +18,8 @@ driver's seconds, the layout-check wave's seconds, and the driver's peak RSS.
 ``throughput``: ``mcalflow run``'s pipeline on LocalCluster(2) at 1e4, 1e5, 1e6 objects
 (the inputs are symbolic links to one tiled MEDS file of 1e4 objects, so disk stays
 small; ids repeat across links, which the pipeline does not mind) against the engine
-alone (``measure_batch`` in this process, one core) in the same run: objects/s,
+alone (``measure_batch`` in this process, one core) in the same run, before and after the
+pipeline (their mean is used; both are printed): objects/s,
 efficiency = rate / (2 x engine rate), and against two engine processes run at once
 (what two cores of this machine give together, which on a virtual machine can be less
 than twice one), driver peak RSS, tasks, and the CPU seconds per
@@ -253,14 +254,21 @@ def throughput_table(max_n: float, work: str, results: str) -> None:
             link = os.path.join(links, f"in{i:04d}.fits")
             if not os.path.exists(link):
                 os.symlink(base, link)
-        single, single_cpu = engine_rate(base)
-        pair = concurrent_engine_rate(base)
+        # the engine before and after the run: on a shared virtual machine one measurement
+        # of it can be 30% off the next, so each row says how far apart the two were
+        before = engine_rate(base), concurrent_engine_rate(base)
         code = f"import sys, json; sys.path.insert(0, {HERE!r}); import bench_scale as b; " \
                f"print(json.dumps(b._throughput_child({n_links}, {work!r})))"
         out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                              check=True).stdout
+        after = engine_rate(base), concurrent_engine_rate(base)
         row = json.loads(out.strip().splitlines()[-1])
+        single = float(np.mean([before[0][0], after[0][0]]))
+        single_cpu = float(np.mean([before[0][1], after[0][1]]))
+        pair = float(np.mean([before[1], after[1]]))
         row.update(engine_rate=single, efficiency=row["rate"] / (2 * single),
+                   engine_rates=[before[0][0], after[0][0]],
+                   engine_pair_rates=[before[1], after[1]],
                    engine_pair_rate=pair, pair_efficiency=row["rate"] / pair,
                    engine_cpu_ms=single_cpu,
                    cpu_efficiency=single_cpu / (row["worker_cpu_ms"] + row["driver_cpu_ms"]))
@@ -275,6 +283,10 @@ def _fmt_tp(r: dict) -> str:
     cpu = (f"  CPU ms/object: workers {r['worker_cpu_ms']:.3f} driver {r['driver_cpu_ms']:.3f} "
            f"engine {r['engine_cpu_ms']:.3f} (CPU efficiency {r['cpu_efficiency']:.2f})"
            if "cpu_efficiency" in r else "")
+    if "engine_rates" in r:
+        pair += (f"  (engine before/after the run: {r['engine_rates'][0]:.0f}/"
+                 f"{r['engine_rates'][1]:.0f} alone, {r['engine_pair_rates'][0]:.0f}/"
+                 f"{r['engine_pair_rates'][1]:.0f} two at once)")
     return (f"{r['objects']:>9.0e} objects {r['tasks']:>5} tasks  {r['seconds']:8.1f} s  "
             f"{r['rate']:7.0f} obj/s  engine alone {r['engine_rate']:6.0f} obj/s/core  "
             f"efficiency {r['efficiency']:.2f}  driver peak RSS {r['peak_rss_mb']:6.0f} MB"

@@ -123,6 +123,35 @@ def test_resume_refuses_a_different_configuration(meds_path, tmp_path):
         run_survey(spec, progress=False)
 
 
+def test_resume_refuses_parts_of_another_numerics_version(meds_path, tmp_path, monkeypatch):
+    """Parts measured by an mcalflow whose numbers differ are never mixed with new ones:
+    resuming is refused, and summarize reads the run with the version it recorded."""
+    import json
+
+    import mcalflow.pipeline.plan as plan_module
+    import mcalflow.pipeline.spec as spec_module
+    from mcalflow.measurement import NUMERICS_VERSION
+    from mcalflow.pipeline.graph import config_key
+
+    out = tmp_path / "run"
+    with monkeypatch.context() as old_code:  # the run as an older version made it
+        old_code.setattr(spec_module, "NUMERICS_VERSION", NUMERICS_VERSION - 1)
+        old_code.setattr(plan_module, "config_key",
+                         lambda c: config_key(c, NUMERICS_VERSION - 1))
+        _, sums = _run(meds_path, out)
+    assert config_key(MetacalConfig(seed=3), NUMERICS_VERSION - 1) != config_key(
+        MetacalConfig(seed=3))
+    again, _ = summarize_catalog(str(out), CUTS)
+    assert_sums_equal(sums, again)
+    with pytest.raises(ValueError, match=f"numerics version {NUMERICS_VERSION - 1};"):
+        _run(meds_path, out)
+    run = json.loads((out / "run.json").read_text())
+    del run["numerics"]
+    (out / "run.json").write_text(json.dumps(run))
+    with pytest.raises(ValueError, match="before numerics versions"):
+        _run(meds_path, out)
+
+
 def test_summarize_new_cut_without_remeasuring(meds_path, tmp_path):
     _, sums = _run(meds_path, tmp_path / "run")
     again, _ = summarize_catalog(str(tmp_path / "run"), CUTS)

@@ -38,7 +38,7 @@ from mcalflow.io.catalog import conform, part_info, part_name, read_catalog, wri
 from mcalflow.io.fingerprint import fingerprint, token
 from mcalflow.io.inputs import open_input
 from mcalflow.io.protocol import StampSource, has_rows
-from mcalflow.measurement import measure_batch
+from mcalflow.measurement import NUMERICS_VERSION, measure_batch
 from mcalflow.stats.patches import assign_patches, patches_from_groups
 from mcalflow.stats.report import REPORT_COLUMNS, RunReport
 from mcalflow.stats.sums import ShearSums, required_columns
@@ -112,10 +112,22 @@ def part_token(input_fp: dict, start: int, stop: int, config: MetacalConfig | st
     return hashlib.blake2b(record.encode(), digest_size=16).hexdigest()
 
 
-def config_key(config: MetacalConfig) -> str:
-    """A short hash of a measurement configuration."""
-    record = json.dumps(config.to_dict(), sort_keys=True, default=str)
-    return hashlib.blake2b(record.encode(), digest_size=16).hexdigest()
+def config_key(config: MetacalConfig, numerics: int | None = NUMERICS_VERSION) -> str:
+    """A short hash of a measurement configuration and the numerics version.
+
+    Parameters
+    ----------
+    config : MetacalConfig
+    numerics : int or None
+        :data:`mcalflow.measurement.NUMERICS_VERSION` of the measuring code (default:
+        this one's); ``None`` for a run recorded before there were versions, whose keys
+        hashed the configuration alone.
+    """
+    record = config.to_dict()
+    if numerics is not None:
+        record = {**record, "numerics": int(numerics)}
+    text = json.dumps(record, sort_keys=True, default=str)
+    return hashlib.blake2b(text.encode(), digest_size=16).hexdigest()
 
 
 @dataclass(frozen=True)

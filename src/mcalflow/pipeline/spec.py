@@ -18,6 +18,7 @@ from mcalflow.config import MetacalConfig
 from mcalflow.errors import InputError, InputNotFoundError, RunError
 from mcalflow.io.catalog import write_bytes_atomic
 from mcalflow.io.fingerprint import describe_change
+from mcalflow.measurement import NUMERICS_VERSION
 from mcalflow.pipeline.graph import InputPlan, Layout, config_key
 from mcalflow.stats.cuts import check_cuts
 from mcalflow.stats.sums import DEFAULT_CUTS
@@ -128,7 +129,9 @@ def run_inputs(run: dict) -> list[InputPlan]:
 def run_layout(out: str, run: dict) -> Layout:
     """The part layout of a recorded run."""
     config = MetacalConfig.from_dict(run["config"])
-    return Layout(os.path.join(out, "catalog"), run["batch_size"], config_key(config))
+    # the recorded version: a run measured by an older mcalflow still summarizes
+    return Layout(os.path.join(out, "catalog"), run["batch_size"],
+                  config_key(config, run.get("numerics")))
 
 
 def write_run_json(spec: RunSpec, plan) -> None:
@@ -141,7 +144,8 @@ def write_run_json(spec: RunSpec, plan) -> None:
         "shear": list(plan.shear) if plan.shear else None,
         "sizes": {inp.path: inp.n for inp in plan.inputs},
         "fingerprints": {inp.path: inp.fingerprint for inp in plan.inputs},
-        "config": spec.config.to_dict(), "cuts": list(spec.cuts), "npatch": spec.npatch,
+        "config": spec.config.to_dict(), "numerics": NUMERICS_VERSION,
+        "cuts": list(spec.cuts), "npatch": spec.npatch,
         "batch_size": spec.batch_size, "patches": plan.patches,
         "parts": plan.n_parts, "objects": plan.n_objects,
     }
@@ -163,6 +167,13 @@ def check_same_run(spec: RunSpec, inputs, fingerprints: dict[str, dict]) -> None
         if old.get(key) != value:
             raise RunError(f"{spec.out} holds a run with a different {key} "
                              f"({old.get(key)!r} != {value!r}); {AFRESH}")
+    if old.get("numerics") != NUMERICS_VERSION:
+        was = ("an mcalflow from before numerics versions" if old.get("numerics") is None
+               else f"numerics version {old['numerics']}")
+        raise RunError(f"{spec.out} holds parts measured by {was}; this mcalflow measures "
+                       f"version {NUMERICS_VERSION}, whose numbers differ, so resuming would "
+                       f"mix the two (`mcalflow summarize` still reads the run as it is); "
+                       f"{AFRESH}")
     old_fps = old.get("fingerprints") or {}
     for path_in in inputs:
         before = old_fps.get(path_in)
