@@ -69,11 +69,12 @@ def phases(sim: str, out: str, workers: int) -> tuple[list[tuple[str, float]], i
 
         run_module.write_outputs = timed_write
         try:
-            result = run_survey(spec, client=client, progress=False, plan=plan)
+            result = run_survey(spec, client=client, progress=False, plan=plan,
+                                after_measuring=starting.close_in_background)
         finally:
             run_module.write_outputs = write
         format_summary(result.sums, plan.shear)
-    mark("cluster close")
+    mark("cluster close (the rest of it)")
     out_marks, prev = [], start
     for name, t in marks:
         out_marks.append((name, t - prev))

@@ -340,6 +340,28 @@ def test_local_workers_keep_freed_memory():
     assert worker_env == {k: str(v) for k, v in WORKER_MALLOC_ENV.items()}
 
 
+def test_cluster_closes_in_the_background_while_outputs_are_written(meds_path, tmp_path):
+    """run_survey hands the cluster back once measured (the CLI closes it in a thread
+    while the figure is drawn); the outputs are written all the same."""
+    from mcalflow.pipeline.cluster import StartingClient
+
+    calls = []
+    with StartingClient(workers=1, quiet=True) as starting:
+        client = starting.result()
+
+        def close():
+            calls.append(os.path.exists(tmp_path / "run" / "sums.nc"))
+            starting.close_in_background()
+
+        spec = RunSpec(inputs=[meds_path], out=str(tmp_path / "run"), config=MetacalConfig(seed=3),
+                       cuts=CUTS, npatch=6, batch_size=16)
+        result = run_survey(spec, client=client, progress=False, after_measuring=close)
+    assert calls == [False]  # called once, before the outputs
+    assert client.status == "closed"
+    assert_sums_equal(result.sums, ShearSums.open(tmp_path / "run" / "sums.nc"))
+    assert os.path.exists(tmp_path / "run" / "summary.png")
+
+
 def test_local_cluster_slows_dask_housekeeping(monkeypatch):
     """The workers run without the statistical profiler and with slow ticks (19% of a
     core idle otherwise), unless the user's Dask configuration says otherwise."""

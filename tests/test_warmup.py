@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import shutil
 import subprocess
 import sys
 import textwrap
@@ -30,7 +31,9 @@ DRIVER = textwrap.dedent("""
 
 
 def _python(script, path, cache_dir):
-    env = {**os.environ, "NUMBA_CACHE_DIR": str(cache_dir)}
+    # mcalflow's cache (the warm-up markers) beside numba's, both fresh for the test
+    env = {**os.environ, "NUMBA_CACHE_DIR": str(cache_dir),
+           "MCALFLOW_CACHE_DIR": str(cache_dir) + "-mcalflow"}
     proc = subprocess.run([sys.executable, "-c", script, path], capture_output=True, text=True,
                           env=env, timeout=600)
     assert proc.returncode == 0, proc.stderr[-3000:]
@@ -46,4 +49,8 @@ def test_driver_compiles_once_and_workers_load_the_cache(tmp_path, noisy_meds):
     assert "MISSES []" in worker.stdout, worker.stdout
     again = _python(DRIVER, path, cache)
     assert "compiling" not in again.stderr  # a warm cache says nothing
-    assert float(again.stdout.split()[-1]) < float(first.stdout.split()[-1])
+    assert float(again.stdout.split()[-1]) == 0.0  # and the marker skips the warm-up
+    shutil.rmtree(cache)  # numba's cache removed: the marker no longer matches
+    third = _python(DRIVER, path, cache)
+    assert "compiling numba kernels" in third.stderr
+    assert "MISSES []" in _python(WORKER, path, cache).stdout

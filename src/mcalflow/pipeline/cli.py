@@ -130,7 +130,11 @@ def _run(args: argparse.Namespace) -> int:
         except USER_ERRORS as err:
             print(f"mcalflow run: error: {err}", file=sys.stderr)
             return 2
-        result = run_survey(spec, client=client, progress=not args.no_progress, plan=plan)
+        # the outputs need no cluster: without a dashboard (which serves until the end),
+        # the workers shut down while the figure is drawn
+        result = run_survey(spec, client=client, progress=not args.no_progress, plan=plan,
+                            after_measuring=None if args.dashboard
+                            else starting.close_in_background)
     summary = result.summary
     print(format_summary(result.sums, plan.shear))
     rate = summary.get("objects_per_second") or 0.0

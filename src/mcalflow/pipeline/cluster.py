@@ -474,6 +474,7 @@ class StartingClient:
         self._manager = dask_client(**options, quiet=True)
         self._client: Client | None = None
         self._error: BaseException | None = None
+        self._closer: threading.Thread | None = None
         self._thread = threading.Thread(target=self._start, name="mcalflow-cluster-start",
                                          daemon=True)
         self._thread.start()
@@ -500,11 +501,25 @@ class StartingClient:
             self._quiet = True
         return self._client
 
+    def close_in_background(self) -> None:
+        """Start closing the client and its cluster in a thread, for a caller whose
+        remaining work needs no cluster (the run's outputs and figure overlap the
+        workers' shutdown); leaving the context manager waits for it."""
+        self._thread.join()
+        if self._error is not None or self._closer is not None:
+            return
+        self._closer = threading.Thread(target=self._manager.__exit__, args=(None, None, None),
+                                        name="mcalflow-cluster-close", daemon=True)
+        self._closer.start()
+
     def __enter__(self) -> StartingClient:
         return self
 
     def __exit__(self, *exc) -> bool:
         self._thread.join()
+        if self._closer is not None:
+            self._closer.join()
+            return False
         if self._error is None:
             return bool(self._manager.__exit__(*exc))
         return False

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import os
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, replace
 
 from mcalflow.errors import RunIncompleteError
@@ -46,7 +47,8 @@ class RunResult:
 
 
 def run_survey(spec: RunSpec, client=None, progress: bool = True,
-               plan: RunPlan | None = None) -> RunResult:
+               plan: RunPlan | None = None,
+               after_measuring: Callable[[], None] | None = None) -> RunResult:
     """Measure a survey and write catalog, sums and summary.
 
     Holds the run directory's lock (:func:`mcalflow.pipeline.lock.run_lock`) throughout.
@@ -61,16 +63,21 @@ def run_survey(spec: RunSpec, client=None, progress: bool = True,
         Show a progress bar.
     plan : RunPlan, optional
         From :func:`plan_run` (made under the same lock); planned here when omitted.
+    after_measuring : callable, optional
+        Called once the totals are in, before the outputs are written: e.g. to start
+        closing the cluster (:meth:`~mcalflow.pipeline.cluster.StartingClient.close_in_background`),
+        which the outputs do not need.
 
     Returns
     -------
     RunResult
     """
     with run_lock(spec.out):
-        return _run_locked(spec, plan or plan_run(spec), client, progress)
+        return _run_locked(spec, plan or plan_run(spec), client, progress, after_measuring)
 
 
-def _run_locked(spec: RunSpec, plan: RunPlan, client, progress: bool) -> RunResult:
+def _run_locked(spec: RunSpec, plan: RunPlan, client, progress: bool,
+                after_measuring: Callable[[], None] | None = None) -> RunResult:
     sums_spec = SumsSpec(cuts=tuple(spec.cuts), npatch=spec.npatch, step=spec.config.step,
                          centers=plan.centers)
     n_obj = plan.n_objects
@@ -86,6 +93,8 @@ def _run_locked(spec: RunSpec, plan: RunPlan, client, progress: bool) -> RunResu
     # per-task totals land in DIR/progress.npz as they come (mcalflow.pipeline.live)
     totals = compute_live(plan, spec.config, sums_spec, spec.out, client, progress)
     elapsed = time.perf_counter() - t0
+    if after_measuring is not None:
+        after_measuring()
     summary = summarize_sums(totals.sums, plan.shear)
     counts = totals.report.count_parts()
     summary.update(

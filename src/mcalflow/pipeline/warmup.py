@@ -6,21 +6,39 @@ every worker of the first run after an install compiles the same kernels at the 
 time, each on its own core, while the progress bar sits at 0%. Measuring two objects of
 the run's own input in the driver compiles exactly the signatures the workers will use
 (same dtypes, same optional arrays) once; the workers then load them.
+
+Once warm, a run's warm-up only loads cached kernels it will not use (~1 s of the
+driver's CPU while the workers start on the same cores). So each warm-up leaves a marker
+in mcalflow's cache directory (:func:`mcalflow.metacal.tables.cache_dir`) named by a hash
+of what it covered: the configuration, the dtypes and layout of the input's arrays, the
+numba and Python versions and numba's own cache state for every mcalflow kernel (the
+index file of each, with its modification time). A later warm-up with the same hash
+skips; anything that could make a worker compile (a new kernel signature, an edited
+``*_nb.py``, a removed cache) changes the hash.
 """
 
 from __future__ import annotations
 
+import hashlib
+import json
+import os
+import platform
 import sys
 import threading
 import time
+from pathlib import Path
 
+import numba
+import numpy as np
 from numba.core import event
+from numba.core.registry import CPUDispatcher
 
 from mcalflow.config import MetacalConfig
 from mcalflow.io.inputs import open_input
 from mcalflow.io.protocol import has_rows
 from mcalflow.measurement import measure_batch
 from mcalflow.metacal.engine_fourier import load_tables
+from mcalflow.metacal.tables import cache_dir
 
 #: seconds of compiling before the warm-up says what it is doing (a short compile needs
 #: no message; a warm cache compiles nothing and says nothing, however loaded the machine)
@@ -42,8 +60,11 @@ class _CompileListener(event.Listener):
 
 
 def warm_kernels(path: str, config: MetacalConfig, start: int = 0, quiet: bool = False,
-                 source=None) -> float:
+                 source=None, trust_marker: bool = True) -> float:
     """Measure two objects of input ``path`` in this process, compiling what is missing.
+
+    Skipped when a marker says an earlier warm-up covered the same kernels and numba's
+    cache is as it left it (module docstring).
 
     Parameters
     ----------
@@ -57,13 +78,20 @@ def warm_kernels(path: str, config: MetacalConfig, start: int = 0, quiet: bool =
         Say nothing, even when compiling.
     source : StampSource, optional
         ``path`` already opened.
+    trust_marker : bool
+        Skip when the marker matches; False always measures (the kernels are then
+        loaded in this process, e.g. before timing it).
 
     Returns
     -------
     float
-        Seconds spent.
+        Seconds spent (0.0 when skipped).
     """
     if source is not None and has_rows(source):  # rows, not stamps: nothing to compile
+        return 0.0
+    source = source if source is not None else open_input(path)
+    batch = source.read_batch(start, min(len(source), start + 2))
+    if trust_marker and _is_marked(config, batch):
         return 0.0
     load_tables()  # imports GalSim: not compiling, so not inside the timed notice
     t0 = time.perf_counter()
@@ -79,8 +107,7 @@ def warm_kernels(path: str, config: MetacalConfig, start: int = 0, quiet: bool =
     thread.start()
     try:
         with event.install_listener("numba:compile", compiling):
-            source = source if source is not None else open_input(path)
-            measure_batch(source.read_batch(start, min(len(source), start + 2)), config)
+            measure_batch(batch, config)
     finally:
         compiled = compiling.started.is_set()
         done.set()
@@ -89,7 +116,63 @@ def warm_kernels(path: str, config: MetacalConfig, start: int = 0, quiet: bool =
     elapsed = time.perf_counter() - t0
     if elapsed > NOTICE_AFTER and compiled and not quiet:
         print(f"mcalflow run: kernels compiled in {elapsed:.0f} s", file=sys.stderr, flush=True)
+    _mark(config, batch)
     return elapsed
+
+
+def warm_key(config: MetacalConfig, batch) -> str:
+    """Hash of what a warm-up of ``batch`` with ``config`` covers (module docstring)."""
+    arrays = {name: None if a is None else [a.dtype.str, a.ndim, bool(a.flags.c_contiguous)]
+              for name, a in vars(batch).items()
+              if a is None or isinstance(a, np.ndarray)}
+    record = {"config": config.to_dict(), "arrays": arrays, "numba": numba.__version__,
+              "python": sys.version, "machine": platform.machine(),
+              "numba_cache_dir": os.environ.get("NUMBA_CACHE_DIR"), "kernels": _kernel_index()}
+    text = json.dumps(record, sort_keys=True, default=str)
+    return hashlib.blake2b(text.encode(), digest_size=16).hexdigest()
+
+
+def _kernel_index() -> list:
+    """Numba's cache index of every mcalflow kernel: path, mtime and size (or None)."""
+    seen, out = set(), []
+    for name, module in list(sys.modules.items()):
+        if not name.startswith("mcalflow"):
+            continue
+        for f in list(vars(module).values()):
+            if isinstance(f, CPUDispatcher) and id(f) not in seen:
+                seen.add(id(f))
+                index = getattr(getattr(getattr(f, "_cache", None), "_cache_file", None),
+                                "_index_path", None)  # numba's cache internals, 0.58-0.61
+                if index is None:
+                    out.append([name, f.__name__, None])
+                    continue
+                try:
+                    st = os.stat(index)
+                    out.append([index, st.st_mtime_ns, st.st_size])
+                except OSError:
+                    out.append([index, None])
+    return sorted(out, key=str)
+
+
+def _marker(config: MetacalConfig, batch) -> Path:
+    return cache_dir() / "warm" / warm_key(config, batch)
+
+
+def _is_marked(config: MetacalConfig, batch) -> bool:
+    try:
+        return _marker(config, batch).exists()
+    except Exception:  # noqa: BLE001 - no marker only means warming up as before
+        return False
+
+
+def _mark(config: MetacalConfig, batch) -> None:
+    """Leave the marker (best effort: an unwritable cache only means warming up again)."""
+    try:
+        marker = _marker(config, batch)
+        marker.parent.mkdir(parents=True, exist_ok=True)
+        marker.touch()
+    except Exception:  # noqa: BLE001
+        pass
 
 
 def measure_rate(path: str, config: MetacalConfig, start: int = 0, n: int = 200,
@@ -100,7 +183,7 @@ def measure_rate(path: str, config: MetacalConfig, start: int = 0, n: int = 200,
     first so compilation is not counted.
     """
     source = source if source is not None else open_input(path)
-    warm_kernels(path, config, start, source=source)
+    warm_kernels(path, config, start, source=source, trust_marker=False)
     batch = source.read_batch(start, min(len(source), start + n))
     t0 = time.perf_counter()
     measure_batch(batch, config)
