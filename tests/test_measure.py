@@ -387,6 +387,51 @@ def test_converged_results_do_not_depend_on_the_start():
         np.testing.assert_allclose(g[key][ok], h[key][ok], rtol=1e-9, atol=1e-9)
 
 
+def test_admom_warm_start_same_fixed_point_fewer_iterations():
+    # metacal's sheared types start from noshear's converged weight: the same objects
+    # sheared by 1% (same noise) must reach the cold start's moments, in fewer iterations
+    rng = np.random.default_rng(11)
+    psf = galsim.Moffat(beta=2.5, fwhm=0.9)
+    n = 12
+    base, sheared = [], []
+    for _ in range(n):
+        gal = galsim.Exponential(half_light_radius=rng.uniform(0.3, 0.8), flux=1.0)
+        gal = gal.shear(g1=rng.uniform(-0.3, 0.3), g2=rng.uniform(-0.3, 0.3))
+        amp = rng.uniform(150, 600)
+        noise = rng.normal(size=(48, 48))
+        for out, g in ((base, 0.0), (sheared, 0.01)):
+            obj = galsim.Convolve(gal.shear(g1=g, g2=-g), psf)
+            out.append(obj.drawImage(nx=48, ny=48, scale=SCALE).array * amp + noise)
+    base, sheared = np.array(base), np.array(sheared)
+    w = np.ones_like(base)
+    r0 = np.full(n, 23.5)
+    start = admom(base, w, J_PLAIN, r0, r0)
+    cold = admom(sheared, w, J_PLAIN, r0, r0, return_niter=True)
+    warm = admom(sheared, w, J_PLAIN, r0, r0, start=start, return_niter=True)
+    assert np.all(cold["flags"] == 0) and np.all(warm["flags"] == 0)
+    for key in ("e1", "e2", "T", "row", "col", "flux", "s2n"):
+        np.testing.assert_allclose(warm[key], cold[key], rtol=1e-8, atol=1e-8)
+    assert warm["niter"].mean() < cold["niter"].mean() - 1.5
+    assert np.all(warm["niter"] <= cold["niter"])
+
+    # started at its own fixed point, it stays there
+    again = admom(sheared, w, J_PLAIN, r0, r0, start=cold, return_niter=True)
+    assert np.all(again["niter"] <= 2)
+    np.testing.assert_allclose(again["e1"], cold["e1"], rtol=0, atol=1e-9)
+    # no usable start (flagged, NaN, not positive definite, beyond max_shift): the round
+    # guess, bit for bit
+    bad = {k: np.array(v, dtype=float) for k, v in start.items() if k != "flags"}
+    bad["flags"] = np.zeros(n, dtype=np.int64)
+    bad["flags"][0] = F.MAXIT
+    bad["Irr"][1] = np.nan
+    bad["Irc"][2] = 2.0 * bad["Icc"][2]
+    bad["row"][3] += 30.0
+    mixed = admom(sheared, w, J_PLAIN, r0, r0, start=bad, return_niter=True)
+    for key in cold:
+        np.testing.assert_array_equal(mixed[key][:4], cold[key][:4])
+    np.testing.assert_array_equal(mixed["niter"][4:], warm["niter"][4:])
+
+
 def test_gauss_fit_of_a_point_source():
     # a star is the kernel itself: T scatters around 0 and T <= 0 is flagged, not raised
     K = np.array([[0.2, 0.01], [0.01, 0.22]])  # [[Icc, Irc], [Irc, Irr]]

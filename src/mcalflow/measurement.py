@@ -12,7 +12,7 @@ import numpy as np
 import pyarrow as pa
 
 from mcalflow import flags as F
-from mcalflow.config import TYPES, MetacalConfig
+from mcalflow.config import TYPE_SHEARS, TYPES, MetacalConfig
 from mcalflow.measure.dispatch import run_estimator
 from mcalflow.measure.result import as_dict, new_result
 from mcalflow.metacal import MetacalImages, get_metacal
@@ -23,7 +23,7 @@ from mcalflow.stamps import StampBatch
 #: Bump it with any change that moves them, however little (engine, estimators, flags,
 #: defaults): it is part of every catalog part's identity and of ``run.json``, so a run is
 #: never resumed, or summarized, with parts measured by two versions.
-NUMERICS_VERSION = 1
+NUMERICS_VERSION = 2
 
 
 def measure_batch(batch: StampBatch, config: MetacalConfig | None = None) -> pa.Table:
@@ -47,23 +47,91 @@ def measure_batch(batch: StampBatch, config: MetacalConfig | None = None) -> pa.
 
 
 def measure_types(batch: StampBatch, mcal: MetacalImages, config: MetacalConfig) -> dict:
-    """Estimator results for every type of ``config.types``: ``{type: result dict}``."""
+    """Estimator results for every type of ``config.types``: ``{type: result dict}``.
+
+    ``noshear`` is measured first and the sheared types start from its result
+    (:func:`sheared_start`): an iterative estimator then only has the step-sized
+    difference to iterate away, to the same fixed point (``am``: ~9.3 iterations instead
+    of ~12.3 at S/N 20-50; it converges linearly, so starting closer saves only a few).
+    """
     k = mcal.kernels
     todo = np.flatnonzero(mcal.flags == 0)
+    jac, row0, col0 = batch.jacobian[todo], batch.row0[todo], batch.col0[todo]
+    kmom = (k.Irr[todo], k.Irc[todo], k.Icc[todo])
     out = {}
-    for t in config.types:
+    noshear = None
+    for t in sorted(config.types, key=lambda name: name != "noshear"):
         res = _empty(len(batch))
         if len(todo):
-            sub = run_estimator(
-                config.estimator, mcal.image(t)[todo], mcal.weight[todo],
-                batch.jacobian[todo], batch.row0[todo], batch.col0[todo],
-                (k.Irr[todo], k.Irc[todo], k.Icc[todo]), wmom_fwhm=config.wmom_fwhm,
-            )
+            start = None
+            if noshear is not None:
+                g = tuple(config.step * s for s in TYPE_SHEARS[t])
+                start = sheared_start(noshear, g, jac, row0, col0, kmom)
+            sub = run_estimator(config.estimator, mcal.image(t)[todo], mcal.weight[todo],
+                                jac, row0, col0, kmom, wmom_fwhm=config.wmom_fwhm,
+                                start=start)
+            if t == "noshear":
+                noshear = sub
             for key in res:
                 res[key][todo] = sub[key]
         res["T_ratio"] = res["T"] / k.T
         out[t] = res
-    return out
+    return {t: out[t] for t in config.types}
+
+
+def sheared_start(
+    res: dict[str, np.ndarray],
+    shear: tuple[float, float],
+    jacobian: np.ndarray,
+    row0: np.ndarray,
+    col0: np.ndarray,
+    kernel_moments: tuple[np.ndarray, np.ndarray, np.ndarray],
+) -> dict[str, np.ndarray]:
+    """Where a result on the ``noshear`` image should move on the image of a type.
+
+    The metacal image of shear ``g`` is the deconvolved object sheared about
+    ``(row0, col0)`` in the sky frame, reconvolved by the same kernel: only the object's
+    part of the moments shears, ``M' = S (M - K) S^T + K`` (``S`` GalSim's shear matrix,
+    ``K`` the kernel's Gaussian moments), and the centre's offset maps by ``S``. For
+    ``am`` this saves ~0.6 iteration over starting from ``res`` unchanged.
+
+    Parameters
+    ----------
+    res : dict of ndarray (N,)
+        ``Irr, Irc, Icc, row, col, flags`` of the noshear measurement.
+    shear : (float, float)
+        The type's applied shear (g1, g2).
+    jacobian : ndarray (N, 2, 2)
+    row0, col0 : ndarray (N,)
+        The centres the shears are applied about.
+    kernel_moments : tuple of ndarray (N,)
+        ``(Irr, Irc, Icc)`` of the kernel's Gaussian fit.
+
+    Returns
+    -------
+    dict of ndarray (N,)
+        ``Irr, Irc, Icc, row, col, flags`` (``flags`` those of ``res``: a flagged object
+        gets no start).
+    """
+    g1, g2 = shear
+    S = np.array([[1 + g1, g2], [g2, 1 - g1]]) / np.sqrt(1 - g1 * g1 - g2 * g2)
+    Kr, Kc, Kx = kernel_moments  # Irr = <vv>, Irc = <uv>, Icc = <uu>
+    M = np.empty((len(row0), 2, 2))  # world covariance [[uu, uv], [uv, vv]] minus the kernel
+    M[:, 0, 0] = res["Icc"] - Kx
+    M[:, 0, 1] = M[:, 1, 0] = res["Irc"] - Kc
+    M[:, 1, 1] = res["Irr"] - Kr
+    M = S @ M @ S.T
+    # the centre's pixel offset d -> J^-1 S J d (J maps pixel offsets to the sky); by
+    # hand, as a singular J must give a NaN start (no start), not raise
+    d = np.stack([res["row"] - row0, res["col"] - col0], axis=1)
+    w = np.einsum("nij,nj->ni", jacobian, d) @ S.T
+    j00, j01, j10, j11 = (jacobian[:, i, j] for i in (0, 1) for j in (0, 1))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        det = j00 * j11 - j01 * j10
+        dr = (j11 * w[:, 0] - j01 * w[:, 1]) / det
+        dc = (-j10 * w[:, 0] + j00 * w[:, 1]) / det
+    return {"Irr": M[:, 1, 1] + Kr, "Irc": M[:, 0, 1] + Kc, "Icc": M[:, 0, 0] + Kx,
+            "row": row0 + dr, "col": col0 + dc, "flags": res["flags"]}
 
 
 def build_table(batch: StampBatch, mcal: MetacalImages, config: MetacalConfig) -> pa.Table:

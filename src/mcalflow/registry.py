@@ -12,8 +12,9 @@ The implementations of a family share one call contract:
 
 - kernels: ``build(psf, jacobian, psf_row0, psf_col0, T, dilation, grow, flags)`` returns
   ``(sigma, image)`` (:func:`mcalflow.metacal.kernels.make_kernels` documents it);
-- estimators: ``(image, weight, jacobian, row0, col0, kernel_moments, wmom_fwhm)`` returns
-  the result dict of :mod:`mcalflow.measure` (:func:`mcalflow.measure.dispatch.run_estimator`);
+- estimators: ``(image, weight, jacobian, row0, col0, kernel_moments, wmom_fwhm, start)``
+  returns the result dict of :mod:`mcalflow.measure`; ``start`` (a result on a nearby
+  image, or None) may be ignored (:func:`mcalflow.measure.dispatch.run_estimator`);
 - engines: :class:`mcalflow.metacal.engine.Engine`.
 """
 

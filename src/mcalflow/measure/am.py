@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from collections.abc import Mapping
+
 import numpy as np
 
 from mcalflow.measure.am_nb import AdmomConfig, admom_batch
@@ -24,6 +26,8 @@ def admom(
     tol: float = 1e-9,
     max_shift: float | np.ndarray | None = None,
     accelerate: bool = True,
+    start: Mapping[str, np.ndarray] | None = None,
+    return_niter: bool = False,
 ) -> dict[str, np.ndarray]:
     """Adaptive second moments of a batch of objects.
 
@@ -39,7 +43,8 @@ def admom(
     jacobian : ndarray (N, 2, 2) or (2, 2)
         ``[[dudrow, dudcol], [dvdrow, dvdcol]]`` in arcsec/pixel.
     row0, col0 : ndarray (N,)
-        Starting centre in zero-based pixels.
+        Starting centre in zero-based pixels (with ``start``: only the origin of
+        ``max_shift``).
     T_guess : float or ndarray (N,), optional
         Starting ``T`` of the weight in arcsec^2; default a round Gaussian of
         sigma = 2 pixels. The fixed point does not depend on it.
@@ -55,6 +60,19 @@ def admom(
         Take the Newton-like step ``M^-1 <- Cw^-1 - M^-1`` (exact in one step for a
         Gaussian, same fixed point) when it keeps M positive definite; False gives the
         plain ``M <- 2 Cw`` iteration. Both converge to the same moments.
+    start : mapping of ndarray (N,), optional
+        A full starting weight per object instead of the round ``T_guess`` at
+        ``(row0, col0)``: ``Irr, Irc, Icc`` (arcsec^2) and centre ``row, col``, e.g. the
+        result of this function on a nearby image of the same objects (metacal's
+        ``noshear`` for its sheared types). Objects whose start is not finite, not
+        positive definite, centred beyond ``max_shift`` or, when the mapping has
+        ``flags``, flagged start from ``T_guess``. ``max_shift`` is still measured from
+        ``(row0, col0)``. The fixed point does not depend on the start, only the
+        number of iterations: the iteration converges linearly (error x ~0.2 per
+        step), so a start 100 times closer saves about 3 of ~12.
+    return_niter : bool
+        Add the iteration count of each object, ``niter`` (int64; 0 without good
+        pixels), to the result.
 
     Returns
     -------
@@ -64,6 +82,7 @@ def admom(
         ``e1 = (Icc - Irr) / T``, ``e2 = 2 Irc / T``; ``flux`` and ``s2n`` from the
         weight Gaussian as the model (:func:`mcalflow.measure.model.model_flux_s2n`).
         Float columns are NaN where flagged, except ``row, col`` (last centroid).
+        With ``return_niter``, also ``niter``.
     """
     stamps = as_inputs(image, weight, jacobian, row0, col0)
     n = stamps.image.shape[0]
@@ -75,6 +94,21 @@ def admom(
     T_guess = per_object(T_guess, n, "T_guess")
     max_shift = per_object(max_shift, n, "max_shift")
     res = new_result(n)
+    niter = np.zeros(n, dtype=np.int64)
     admom_batch(stamps, T_guess, max_shift,
-                AdmomConfig(int(maxiter), float(tol), bool(accelerate)), res)
-    return as_dict(res)
+                AdmomConfig(int(maxiter), float(tol), bool(accelerate)), res,
+                None if start is None else _start_array(start, n), niter)
+    out = as_dict(res)
+    if return_niter:
+        out["niter"] = niter
+    return out
+
+
+def _start_array(start: Mapping[str, np.ndarray], n: int) -> np.ndarray:
+    """The (N, 5) ``(Irr, Irc, Icc, row, col)`` starts of :func:`admom`; NaN rows (no
+    start) where ``start["flags"]`` is set."""
+    arr = np.stack([per_object(start[k], n, f"start[{k!r}]")
+                    for k in ("Irr", "Irc", "Icc", "row", "col")], axis=1)
+    if "flags" in start:
+        arr[np.asarray(start["flags"]) != 0] = np.nan
+    return arr

@@ -181,13 +181,60 @@ class AdmomConfig(NamedTuple):
 
 
 @njit(cache=True, nogil=True)
-def admom_one(image, weight, jac, row0, col0, T_guess, max_shift, conf, res):
+def round_weight(T_guess):
+    """The default starting weight ``(Muu, Muv, Mvv, uc, vc)``: round, of size
+    ``T_guess``, centred on the starting centre (world offset ``uc = vc = 0``)."""
+    return 0.5 * T_guess, 0.0, 0.5 * T_guess, 0.0, 0.0
+
+
+@njit(cache=True, nogil=True)
+def starting_weight(jac, row0, col0, T_guess, max_shift, start):
+    """Starting weight ``(Muu, Muv, Mvv, uc, vc)`` from ``start = (Irr, Irc, Icc, row,
+    col)`` (a converged result on a nearby image: world covariance in arcsec^2, centre in
+    pixels); ``(uc, vc)`` is the centre's world offset from ``(row0, col0)``.
+
+    An unusable start (not finite, not positive definite, or centred beyond
+    ``max_shift``) gives :func:`round_weight`, so NaN marks "no start" for one object.
+    """
+    Irr, Irc, Icc, row, col = start[0], start[1], start[2], start[3], start[4]
+    dr = row - row0
+    dc = col - col0
+    uc = jac[0, 0] * dr + jac[0, 1] * dc
+    vc = jac[1, 0] * dr + jac[1, 1] * dc
+    T = Irr + Icc
+    # the negated comparisons are False for NaN, which thus falls back to the round guess
+    if not (
+        Irr > 0.0 and Icc > 0.0
+        and Irr * Icc - Irc * Irc > MIN_ONE_MINUS_E2 * 0.25 * T * T
+        and uc * uc + vc * vc <= max_shift * max_shift
+    ):
+        return round_weight(T_guess)
+    return Icc, Irc, Irr, uc, vc
+
+
+@njit(cache=True, nogil=True)
+def admom_one(image, weight, jac, row0, col0, T_guess, max_shift, conf, res, start=None):
     """Adaptive moments of one object from centre ``(row0, col0)`` and weight size
     ``T_guess`` (arcsec^2), the centroid held within ``max_shift`` (arcsec) of it.
 
-    Fills the record ``res`` (:data:`~mcalflow.measure.result.RESULT_DTYPE`) and
-    returns its flags; ``conf`` is an :class:`AdmomConfig`.
+    ``start``, optional, is a full starting weight ``(Irr, Irc, Icc, row, col)``
+    (:func:`starting_weight`) that replaces the round ``T_guess`` at ``(row0, col0)``;
+    ``max_shift`` stays measured from ``(row0, col0)``. Fills the record ``res``
+    (:data:`~mcalflow.measure.result.RESULT_DTYPE`) and returns its flags; ``conf`` is
+    an :class:`AdmomConfig`.
     """
+    if start is None:
+        w0 = round_weight(T_guess)
+    else:
+        w0 = starting_weight(jac, row0, col0, T_guess, max_shift, start)
+    return admom_iterate(image, weight, jac, row0, col0, w0, max_shift, conf, res)[0]
+
+
+@njit(cache=True, nogil=True)
+def admom_iterate(image, weight, jac, row0, col0, w0, max_shift, conf, res):
+    """The iteration of :func:`admom_one` from the weight ``w0 = (Muu, Muv, Mvv, uc, vc)``
+    (:func:`round_weight`, :func:`starting_weight`); returns ``(flags, iterations)``, the
+    number of weighted sums taken (0 without good pixels)."""
     maxiter, tol, accelerate = conf
     ny, nx = image.shape
     res.row = row0
@@ -201,16 +248,15 @@ def admom_one(image, weight, jac, row0, col0, T_guess, max_shift, conf, res):
         if has_good:
             break
     if not has_good:
-        return finalize(F.NO_GOOD_PIXELS, res, F.FIT_FAILED)
+        return finalize(F.NO_GOOD_PIXELS, res, F.FIT_FAILED), 0
 
-    uc = 0.0  # weight centre, world offset from (row0, col0)
-    vc = 0.0
-    Muu = 0.5 * T_guess
-    Mvv = 0.5 * T_guess
-    Muv = 0.0
+    # weight covariance and centre (world offset from (row0, col0))
+    Muu, Muv, Mvv, uc, vc = w0
     flag = F.MAXIT
     prev_change = math.inf
+    niter = 0
     for _ in range(maxiter):
+        niter += 1
         dr0, dc0 = world_to_pixel(jac, uc, vc)
         rc = row0 + dr0
         cc = col0 + dc0
@@ -292,15 +338,27 @@ def admom_one(image, weight, jac, row0, col0, T_guess, max_shift, conf, res):
         flux, s2n = flux_s2n_one(image, weight, jac, res.row, res.col, Muu, Muv, Mvv)
         res.flux = flux
         res.s2n = s2n
-    return finalize(flag, res, F.FIT_FAILED)
+    return finalize(flag, res, F.FIT_FAILED), niter
 
 
 @njit(cache=True, nogil=True)
-def admom_batch(stamps, T_guess, max_shift, conf, res):
+def admom_batch(stamps, T_guess, max_shift, conf, res, start=None, niter=None):
     """Run :func:`admom_one` on every object of ``stamps`` (a
     :class:`~mcalflow.measure.result.Stamps`) with its ``T_guess[i]`` and
-    ``max_shift[i]`` (N,); fills the records ``res`` (N,) in place."""
+    ``max_shift[i]`` (N,); fills the records ``res`` (N,) in place.
+
+    ``start``, optional (N, 5): each object's starting weight ``(Irr, Irc, Icc, row,
+    col)`` (:func:`starting_weight`; a NaN row starts from ``T_guess``). ``niter``,
+    optional (N,) int64, receives each object's iteration count.
+    """
     image, weight, jac, row0, col0 = stamps
     for i in range(image.shape[0]):
-        admom_one(image[i], weight[i], jac[i], row0[i], col0[i], T_guess[i], max_shift[i],
-                  conf, res[i])
+        if start is None:
+            w0 = round_weight(T_guess[i])
+        else:
+            w0 = starting_weight(jac[i], row0[i], col0[i], T_guess[i], max_shift[i],
+                                 start[i])
+        _, k = admom_iterate(image[i], weight[i], jac[i], row0[i], col0[i], w0,
+                             max_shift[i], conf, res[i])
+        if niter is not None:
+            niter[i] = k
