@@ -214,3 +214,58 @@ def test_lattice_shortcut_only_for_signed_permutations():
     batch = noisy_batch(jacobian=pjac[:, ::-1].copy(), n=2, seed=5)
     mcal = get_metacal(batch, MetacalConfig(engine="fourier"))
     assert np.all(mcal.flags == 0) and np.isfinite(mcal.images).all()
+
+
+@pytest.mark.parametrize("angle, g, shape", [
+    (30.0, (0.02, 0.0), (25, 25)),     # the lattice part P is the identity or R90 ...
+    (100.0, (-0.03, 0.01), (24, 24)),  # ... or any other: every quadrant, even stamps,
+    (200.0, (0.01, 0.03), (25, 21)),   # non-square stamps
+    (290.0, (0.05, -0.04), (21, 25)),
+])
+def test_rotated_psf_grid_is_the_dtft_of_the_rotated_psf(angle, g, shape):
+    """The off-lattice fixnoise PSF: gathering its grid (built by four 1-d passes) at any
+    q gives the exact transform B(Q^T q) of the PSF's pixels, to 1e-5 of B(0), and keeps
+    its relative precision where B is small (double-precision transform)."""
+    from mcalflow.metacal import engine_fourier as ef
+    from mcalflow.metacal import engine_fourier_nb as enb
+    from mcalflow.metacal.fixnoise import NOISE_PSF_ROTATION_DEG
+
+    jac = rotated_jacobian(angle_deg=angle, g1=g[0], g2=g[1])
+    psf = galsim.Kolmogorov(fwhm=1.1).shear(g1=0.02, g2=-0.01).drawImage(
+        nx=shape[1], ny=shape[0], wcs=galsim_wcs(jac), offset=(0.3, -0.2)).array[None]
+    pjac = ef._pixel_jacobian(jac[None])
+    rot = np.linalg.inv(pjac) @ ef._rotation_matrix(NOISE_PSF_ROTATION_DEG)[None] @ pjac
+    assert not ef._is_conformal_rotation(rot)[0]
+    w = enb.KERNEL_WIDTH
+    beta, coeffs = ef._es_kernel(w, ef.POLY_DEGREE)
+    beta_pass, pass_coeffs = ef._es_kernel(w, ef.POLY_DEGREE, ef.PASS_BETA * w)
+    npad, oy, ox = 108, 64, 12
+    lattice, factors = ef._rotation_factors(rot)
+    half = ef._rotated_psf_half(ef._lattice_rotate(psf, lattice), factors, npad, w, beta,
+                                beta_pass)
+    grid = np.zeros((2 * oy + 1, ox + oy + 1, enb.NLANE), np.float32)
+    enb._rotated_psf_lanes(half[0], factors[0], oy, ox, pass_coeffs, grid)
+    lanes = grid[..., 6].astype(float) + 1j * grid[..., 7]
+
+    rng = np.random.default_rng(1)
+    radius = np.concatenate([rng.uniform(0, 3.0, 150), rng.uniform(2.6, 3.1, 150)])
+    theta = rng.uniform(-np.pi / 2, np.pi / 2, radius.size)  # the drawn half plane
+    q = np.stack([radius * np.cos(theta), radius * np.sin(theta)], axis=1)
+    got = np.empty(len(q), complex)
+    wx, wy = np.empty(w), np.empty(w)
+    for j, qq in enumerate(q):
+        x0 = enb._weights(qq[0] * npad / (2 * np.pi), coeffs, wx) + ox
+        y0 = enb._weights(qq[1] * npad / (2 * np.pi), coeffs, wy) + oy
+        got[j] = wy @ lanes[y0:y0 + w, x0:x0 + w] @ wx
+    y, x = np.meshgrid(np.arange(shape[0]) - shape[0] // 2,
+                       np.arange(shape[1]) - shape[1] // 2, indexing="ij")
+    pos = rot[0] @ np.stack([x.ravel(), y.ravel()])
+    want = np.exp(-1j * q @ pos) @ psf[0].ravel()
+    err = np.abs(got - want) / psf.sum()
+    assert err.max() < 1e-5, err.max()
+    # where B is below 1e-4 of B(0) (down to ~4e-7 near the band edge), its relative
+    # error stays ~1e-4: a float32 transform's 1e-8 of B(0) would be 1e-2 there
+    small = np.abs(want) < 1e-4 * psf.sum()
+    assert small.sum() > 50
+    rel = np.abs(got - want)[small] / np.abs(want[small])
+    assert rel.max() < 1e-3, rel.max()

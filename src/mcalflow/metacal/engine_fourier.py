@@ -85,6 +85,7 @@ from mcalflow.metacal.engine_fourier_nb import (
     Grids,
     PointSets,
     metacal_spectra,
+    rotated_psf_sources,
 )
 from mcalflow.metacal.fixnoise import NOISE_PSF_ROTATION_DEG
 from mcalflow.metacal.kernels import Kernels
@@ -103,6 +104,11 @@ CHUNK = 64
 OUT_MARGIN = 8
 #: alias the kx = -pi term into the Nyquist column (GalSim's Hermitian wrap)
 NYQUIST_SUM = False
+#: ES kernel's beta / width for the 1-d passes of the off-lattice fixnoise PSF: their
+#: sources (the PSF stamp) lie within a third of the grid, where a sharper kernel than
+#: the gathers' (2.30) is more accurate: B(Q^T q) to 3.2e-6 of B(0) instead of 6.5e-6
+#: (the gathers' own error with one 2-d gather is 2.2e-6)
+PASS_BETA = 2.67
 #: GalSim's InterpolatedImage padding and maxk threshold (for the PSF maxk emulation)
 GALSIM_PAD = 4
 MAXK_THRESHOLD = 1e-4
@@ -210,9 +216,9 @@ def _even_fast_len(n: int) -> int:
 
 # ------------------------------------------------------------------- interpolation kernel
 @lru_cache(maxsize=8)
-def _es_kernel(w: int, degree: int) -> tuple[float, np.ndarray]:
+def _es_kernel(w: int, degree: int, beta: float | None = None) -> tuple[float, np.ndarray]:
     """beta and Horner coefficients ``(degree + 1, w)`` of the ES kernel of width ``w``."""
-    beta = 2.30 * w
+    beta = 2.30 * w if beta is None else beta
     x = np.cos(np.pi * (np.arange(64) + 0.5) / 64) * 0.5  # Chebyshev nodes on [-1/2, 1/2]
     coeffs = np.empty((w, degree + 1))
     for tap in range(w):
@@ -272,19 +278,99 @@ def _lanczos_kval(dk: float) -> np.ndarray:
 # -------------------------------------------------------------------------------- grids
 def _forward(arr: np.ndarray, npad: int, w: int, beta: float) -> np.ndarray:
     """Deapodised, zero-padded rfft2 of stamps, positions relative to pixel (ny//2, nx//2)."""
-    n, ay, ax = arr.shape
-    ry, rx = ay // 2, ax // 2
+    _, ay, ax = arr.shape
     deap = np.outer(_deapodisation(ay, w, beta, npad), _deapodisation(ax, w, beta, npad))
-    src = (arr * deap).astype(np.float32)  # single precision from here on
-    # pixel (ry, rx) at the grid origin; the kx pass only over the stamp's rows
-    rows = np.zeros((n, ay, npad), np.float32)
+    return _padded_rfft2((arr * deap).astype(np.float32), npad)  # single from here on
+
+
+def _padded_rfft2(src: np.ndarray, npad: int) -> np.ndarray:
+    """rfft2 of stamps zero-padded to ``npad``, pixel (ny//2, nx//2) at the grid origin,
+    in the precision of ``src`` (float32: complex64)."""
+    n, ay, ax = src.shape
+    ry, rx = ay // 2, ax // 2
+    # the kx pass only over the stamp's rows
+    rows = np.zeros((n, ay, npad), src.dtype)
     rows[:, :, : ax - rx] = src[:, :, rx:]
     rows[:, :, npad - rx:] = src[:, :, :rx]
     half = sfft.rfft(rows, axis=2, workers=1)
-    pad = np.zeros((n, npad, npad // 2 + 1), dtype=np.complex64)
+    pad = np.zeros((n, npad, npad // 2 + 1), dtype=half.dtype)
     pad[:, : ay - ry] = half[:, ry:]
     pad[:, npad - ry:] = half[:, :ry]
     return sfft.fft(pad, axis=1, workers=1, overwrite_x=True)
+
+
+#: the lattice rotations (pixel frame), candidates for the lattice part P of Q = V P
+_LATTICE_ROTATIONS = np.array([[[1, 0], [0, 1]], [[0, -1], [1, 0]], [[-1, 0], [0, -1]],
+                               [[0, 1], [-1, 0]]], dtype=np.int64)
+
+
+def _rotation_factors(rot: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Split the fixnoise rotations ``Q`` (N, 2, 2) into ``V P``, P a lattice rotation and
+    ``V^T = [[1, 0], [a, 1]] diag(s1, 1) [[1, b], [0, 1]] diag(1, s2)``.
+
+    P (applied to the PSF's pixels: exact) is the lattice rotation whose ``V = Q P^T``
+    has the largest ``V[0, 0]``, so that ``s1 = V[0, 0] > 0`` and ``s2 = 1 / s1 > 0``
+    (both near 1 on a mildly sheared WCS, where V is near the identity). Returns the
+    index of P in :data:`_LATTICE_ROTATIONS` (N,) and (a, b, s1, s2) (N, 4).
+    """
+    # (Q P^T)[0, 0] for P = I, R90, R180, R270: Q00, -Q01, -Q00, Q01
+    k = np.argmax(np.stack([rot[:, 0, 0], -rot[:, 0, 1], -rot[:, 0, 0], rot[:, 0, 1]]),
+                  axis=0)
+    v = rot @ np.transpose(_LATTICE_ROTATIONS[k], (0, 2, 1)).astype(np.float64)
+    s1 = v[:, 0, 0]
+    a = v[:, 0, 1] / s1
+    s2 = v[:, 1, 1] - a * v[:, 1, 0]
+    b = v[:, 1, 0] / (s1 * s2)
+    return k, np.stack([a, b, s1, s2], axis=1)
+
+
+def _lattice_rotate(stamps: np.ndarray, k: np.ndarray) -> np.ndarray:
+    """Stamps rotated by the lattice rotations ``_LATTICE_ROTATIONS[k]`` about pixel
+    (ny//2, nx//2), on an odd square grid with that pixel at its centre (exact: a
+    permutation of the pixels)."""
+    n, py, px = stamps.shape
+    half = max(py // 2, px // 2, py - 1 - py // 2, px - 1 - px // 2)
+    size = 2 * half + 1
+    out = np.zeros((n, size, size))
+    y, x = np.meshgrid(np.arange(py) - py // 2, np.arange(px) - px // 2, indexing="ij")
+    for kk in np.unique(k):
+        sel = np.flatnonzero(k == kk)
+        p = _LATTICE_ROTATIONS[kk]
+        xr = p[0, 0] * x + p[0, 1] * y  # x' = P x, pixel frame (x = column)
+        yr = p[1, 0] * x + p[1, 1] * y
+        out[sel[:, None, None], yr + half, xr + half] = stamps[sel]
+    return out
+
+
+@lru_cache(maxsize=8)
+def _es_hat_poly(w: int, beta: float, degree: int = 12) -> np.ndarray:
+    """Coefficients (highest power first) of ``phi_hat`` as a polynomial in ``nu^2``,
+    ``nu = x / npad`` in [0, 1/2] (phi_hat depends on x / npad only): 1.5e-12 relative."""
+    nu = np.linspace(0.0, 0.5, 4001)
+    f = _es_hat(nu * 108, w, beta, 108)
+    fit = np.polynomial.polynomial.Polynomial.fit(nu**2, f, degree, domain=[0, 0.25],
+                                                   window=[0, 0.25])
+    return fit.coef[::-1].copy()
+
+
+def _rotated_psf_half(psf: np.ndarray, factors: np.ndarray, npad: int, w: int,
+                      beta: float, beta_pass: float) -> np.ndarray:
+    """Half planes whose four 1-d interpolations give the stamps ``psf`` (already rotated
+    by the lattice part P of ``Q = V P``) rotated by ``V``.
+
+    The rfft2 of the PSF stamps divided by the transform of the kernel at the coordinate
+    each of the four passes of :func:`engine_fourier_nb._rotated_psf_lanes` (kernel
+    ``beta_pass``) and the final 2-d gather (``beta``) interpolate its sources along
+    (:func:`engine_fourier_nb.rotated_psf_sources`). Each pass then consumes its factor, so the gathers return ``B(Q^T q)`` of the stamp's
+    pixels (positions relative to pixel (ny//2, nx//2)). The transform is double
+    precision, rounded to single after it: every value keeps its relative precision, so
+    B stays accurate where it is small (float32 transforms leave ~1e-8 of B(0) there, up
+    to 4e-3 of B near the maxk of a Kolmogorov PSF).
+    """
+    src = np.empty(psf.shape)
+    rotated_psf_sources(psf, np.asarray(factors, np.float64), npad,
+                        _es_hat_poly(w, beta), _es_hat_poly(w, beta_pass), src)
+    return _padded_rfft2(src, npad).astype(np.complex64)
 
 
 def _ring_maxk(arr: np.ndarray) -> np.ndarray:
@@ -396,18 +482,39 @@ def _chunk(image, psf, jacobian, row0, col0, psf_row0, psf_col0, kernels, types,
 
     conformal = _is_conformal_rotation(rot)  # per object: batch mates must not matter
     fused = conformal & (noise is not None)
-    # reach of every gather (sets and rotated PSF) in grid nodes, for the extended grids;
-    # the drawn half plane has kx >= 0, so few negative-kx nodes are needed unless the
-    # rotated PSF is gathered separately
+    # reach of every gather in grid nodes, for the extended grids; the drawn half plane
+    # has kx >= 0, so few negative-kx nodes are needed
     kreach = hmax * dk_out
     reach = np.abs(set_mt).sum(axis=3).max() * kreach
-    reach = max(reach, (np.abs(rot_t)[:, None] @ np.abs(set_mt)).sum(axis=3).max() * kreach)
     oy = int(np.ceil(reach / dgrid)) + w // 2 + 2
-    ox = oy
-    if noise is None or fused.all():
-        neg = np.abs(set_mt[:, :, 0, 1]).max() * kreach
-        ox = int(np.ceil(neg / dgrid)) + w // 2 + 2
+    neg = np.abs(set_mt[:, :, 0, 1]).max() * kreach
+    ox = int(np.ceil(neg / dgrid)) + w // 2 + 2
     rot_int = np.where(fused[:, None, None], np.round(rot_t), 0).astype(np.int64)
+    # off-lattice fixnoise: the rotated PSF's own grid (lanes 6, 7 of the gathers), once
+    # per distinct PSF and rotation
+    lattice, factors = _rotation_factors(rot)
+    pass_beta, pass_coeffs = _es_kernel(w, POLY_DEGREE, PASS_BETA * w)
+    rotated = np.flatnonzero(~fused) if noise is not None else np.zeros(0, np.int64)
+    rot_psf_index = np.full(n, -1, np.int64)
+    if len(rotated):
+        keys: dict = {}
+        first = []
+        for i in rotated:
+            j = keys.setdefault((psf_index[i], rot[i].tobytes()), len(keys))
+            if j == len(first):
+                first.append(i)
+            rot_psf_index[i] = j
+        rot_half = _rotated_psf_half(_lattice_rotate(psf[first], lattice[first]),
+                                     factors[first], npad, w, beta, pass_beta)
+        # every pass must read its sources inside the kernel's window (phi_hat's fit):
+        # true unless the WCS is absurdly skewed
+        a, b, s1, s2 = np.abs(factors[rotated]).T
+        r = 0.5 * np.hypot(py, px)
+        z1 = (1 + a) * r
+        z2 = b * s1 * z1 + r
+        ok[rotated] &= np.maximum.reduce([z1, s1 * z1, z2, s2 * z2]) < 0.45 * npad
+    else:
+        rot_half = np.zeros((1, npad, npad // 2 + 1), np.complex64)
 
     # interpolation weights depend on the Jacobian and drawn range only: reused from the
     # previous object when those are bitwise equal
@@ -438,9 +545,11 @@ def _chunk(image, psf, jacobian, row0, col0, psf_row0, psf_col0, kernels, types,
     img_set[img_out[img_out >= 0]] = np.flatnonzero(img_out >= 0)
     metacal_spectra(
         Grids(img_half, img_half if noise_half is None else noise_half, psf_half, psf_index,
-              noise is not None, oy, ox, 2 * oy + 1, ox + oy + 1, coeffs),
+              noise is not None, oy, ox, 2 * oy + 1, ox + oy + 1, coeffs, rot_half,
+              rot_psf_index, pass_coeffs),
         PointSets(set_mt, img_out, noise_out, img_set),
-        Geometry(half, same_geometry, jinv_t, maxk_psf**2, rot_t, fused, rot_int, ~conformal),
+        Geometry(half, same_geometry, jinv_t, maxk_psf**2, rot_t, fused, rot_int, ~conformal,
+                 factors),
         Drawing(kern, ph_img_x, ph_img_y, ph_n_x, ph_n_y, table, 1e-4, NYQUIST_SUM),
         spec, bad)
     # inverse: ky pass on the half plane, keep the stamp's rows, then the real kx pass

@@ -208,32 +208,6 @@ def _row_weights(m0, m1, ky, h, dk_out, inv_d, coeffs, off, i0, frac, wt):
 
 
 @nb.njit(cache=True, inline="always")
-def _rot_row_weights(mt, rot_t, ky, lo, hi, dk_out, inv_d, coeffs, ox, oy, x0, y0, fx, fy,
-                     wx, wy):
-    """Kernel weights of the rotated-PSF points ``p = Q^T M^T k`` along one output row.
-
-    ``x0[ix]``, ``y0[ix]`` are the first grid nodes (plus ``ox``, ``oy``) and ``wx[tap,
-    ix]``, ``wy[tap, ix]`` the weights at ``kx = ix dk_out`` for ``lo <= ix <= hi`` (the
-    row's points inside the PSF maxk); ``p`` is evaluated as ``Q^T (M^T k)``.
-    """
-    w = KERNEL_WIDTH
-    for ix in range(lo, hi + 1):
-        kx = ix * dk_out
-        qx = mt[0, 0] * kx + mt[0, 1] * ky
-        qy = mt[1, 0] * kx + mt[1, 1] * ky
-        tx = (rot_t[0, 0] * qx + rot_t[0, 1] * qy) * inv_d
-        ty = (rot_t[1, 0] * qx + rot_t[1, 1] * qy) * inv_d
-        jx = np.ceil(tx - 0.5 * w)
-        jy = np.ceil(ty - 0.5 * w)
-        fx[ix] = tx - jx - 0.5 * w + 0.5
-        fy[ix] = ty - jy - 0.5 * w + 0.5
-        x0[ix] = int(jx) + ox
-        y0[ix] = int(jy) + oy
-    _horner_rows(fx, lo, hi, coeffs, wx)
-    _horner_rows(fy, lo, hi, coeffs, wy)
-
-
-@nb.njit(cache=True, inline="always")
 def _uhat_ratio_row(mt, rot_t, ky, lo, hi, dk_out, table, dk, out, jtab, ftab, vtab):
     """``U(q) / U(Q^T q)`` along one output row (NaN where the denominator vanishes).
 
@@ -370,6 +344,13 @@ class Grids(NamedTuple):
         slower).
     coeffs : float64 (POLY_TERMS, w)
         Polynomial coefficients of the interpolation kernel (highest power first).
+    rot_psf : complex64 (R, Np, Np // 2 + 1)
+        Half planes of the PSFs rotated for an off-lattice fixnoise
+        (:func:`engine_fourier._rotated_psf_half`); object ``i`` reads
+        ``rot_psf[rot_psf_index[i]]`` (-1: none, the noise path is on the lattice or absent).
+    rot_psf_index : int64 (N,)
+    pass_coeffs : float64 (POLY_TERMS, w)
+        The kernel of the rotated PSF's 1-d passes (a larger beta: ``PASS_BETA``).
     """
 
     img: np.ndarray
@@ -382,6 +363,9 @@ class Grids(NamedTuple):
     ey_n: int
     ex_n: int
     coeffs: np.ndarray
+    rot_psf: np.ndarray
+    rot_psf_index: np.ndarray
+    pass_coeffs: np.ndarray
 
 
 class PointSets(NamedTuple):
@@ -427,6 +411,10 @@ class Geometry(NamedTuple):
     use_uhat : bool (N,)
         Object i's rotated PSF is off the pixel lattice, so that the interpolant's
         transform does not cancel in its noise path.
+    rot_factors : float64 (N, 4)
+        ``(a, b, s1, s2)`` of the off-lattice part of ``Q = V P``, ``V^T = [[1, 0], [a, 1]]
+        diag(s1, 1) [[1, b], [0, 1]] diag(1, s2)`` (:func:`engine_fourier._rotation_factors`;
+        P is applied to the PSF's pixels before its transform).
     """
 
     half: np.ndarray
@@ -437,6 +425,7 @@ class Geometry(NamedTuple):
     fused: np.ndarray
     rot_index: np.ndarray
     use_uhat: np.ndarray
+    rot_factors: np.ndarray
 
 
 class Drawing(NamedTuple):
@@ -520,10 +509,11 @@ def metacal_spectra(grids, sets, geometry, drawing, out, bad):
     hmax = kern.shape[2] - 1
     dk_out = 2.0 * np.pi / nout
     inv_d = 1.0 / dgrid
-    grid = np.zeros((ey_n, ex_n, NLANE), np.float32)  # lanes 6, 7 stay zero
+    rot_psf, rot_psf_index = grids.rot_psf, grids.rot_psf_index
+    rot_factors = geometry.rot_factors
+    grid = np.zeros((ey_n, ex_n, NLANE), np.float32)  # lanes 6, 7: rotated PSF or zero
     gflat = grid.reshape(-1)
     grs = np.uint64(ex_n * NLANE)
-    pgrid = np.zeros((ey_n, 2 * ex_n), np.float32)
     span = 2 * (oy + ox) + 2
     wrap = np.empty(2 * span + 1, np.int64)  # v mod npad without integer division
     for v in range(-span, span + 1):
@@ -543,14 +533,8 @@ def metacal_spectra(grids, sets, geometry, drawing, out, bad):
     rfrac = np.empty(hmax + 1)
     rwx = np.empty((nsets, 2 * hmax + 1, w, hmax + 1), np.float32)
     rwy = np.empty((nsets, 2 * hmax + 1, w, hmax + 1), np.float32)
-    # off-lattice noise path: weights of the rotated-PSF points and the interpolant
-    # ratio, tabulated per row like the sets' (they depend on the geometry only)
-    ex0 = np.empty((nsets, 2 * hmax + 1, hmax + 1), np.int64)
-    ey0 = np.empty((nsets, 2 * hmax + 1, hmax + 1), np.int64)
-    efx = np.empty(hmax + 1)
-    efy = np.empty(hmax + 1)
-    ewx = np.empty((nsets, 2 * hmax + 1, w, hmax + 1), np.float32)
-    ewy = np.empty((nsets, 2 * hmax + 1, w, hmax + 1), np.float32)
+    # off-lattice noise path: the interpolant ratio, tabulated per row like the sets'
+    # weights (it depends on the geometry only)
     uratio = np.ones((nsets, 2 * hmax + 1, hmax + 1))
     # per set and row: the columns inside the PSF maxk circle
     rlo = np.zeros((nsets, 2 * hmax + 1), np.int64)
@@ -558,12 +542,12 @@ def metacal_spectra(grids, sets, geometry, drawing, out, bad):
     ujtab = np.empty((4, hmax + 1), np.int64)
     uftab = np.empty((4, hmax + 1))
     uvtab = np.empty((4, hmax + 1))
-    erow = np.empty(hmax + 1, np.complex128)
     for i in range(half.shape[0]):
         _extend(img[i], noise[i] if has_noise else img[i], psf[psf_index[i]], has_noise,
                 npad, oy, ox, wrap, span, grid)
-        if has_noise and not fused[i]:
-            _psf_plane(grid, pgrid)
+        j = rot_psf_index[i]
+        if j >= 0 and (i == 0 or j != rot_psf_index[i - 1]):  # else lanes 6, 7 hold it
+            _rotated_psf_lanes(rot_psf[j], rot_factors[i], oy, ox, grids.pass_coeffs, grid)
         h = half[i]
         new_weights = i == 0 or not same_geometry[i]
         kmax2 = maxk2[i]
@@ -574,18 +558,14 @@ def metacal_spectra(grids, sets, geometry, drawing, out, bad):
             # the row ranges inside the PSF maxk circle, |J^-T M^T k| <= maxk, for both
             # passes (pass 2 reads these, so both see the same end points)
             _circle_rows(jinv_t[i], set_mt[i, s], kmax2, dk_out, h, hmax, rlo[s], rhi[s])
-            # off-lattice noise path: tables of whole rows (a range from the maxk
+            # off-lattice noise path: ratio tables of whole rows (a range from the maxk
             # circle measured slower: the row loops vectorise from column 0)
-            if new_weights and has_noise and set_noise_out[s] >= 0 and not fused[i]:
+            if (new_weights and has_noise and set_noise_out[s] >= 0 and not fused[i]
+                    and use_uhat[i]):
                 for iy in range(hmax - h, hmax + h + 1):
-                    ky = (iy - hmax) * dk_out
-                    _rot_row_weights(set_mt[i, s], rot_t[i], ky, 0, h, dk_out, inv_d,
-                                     coeffs, ox, oy, ex0[s, iy], ey0[s, iy], efx, efy,
-                                     ewx[s, iy], ewy[s, iy])
-                    if use_uhat[i]:
-                        _uhat_ratio_row(set_mt[i, s], rot_t[i], ky, 0, h, dk_out,
-                                        uhat_table, uhat_dk, uratio[s, iy], ujtab, uftab,
-                                        uvtab)
+                    _uhat_ratio_row(set_mt[i, s], rot_t[i], (iy - hmax) * dk_out, 0, h,
+                                    dk_out, uhat_table, uhat_dk, uratio[s, iy], ujtab, uftab,
+                                    uvtab)
             ma, mb = set_mt[i, s, 0, 0], set_mt[i, s, 0, 1]
             mc, md = set_mt[i, s, 1, 0], set_mt[i, s, 1, 1]
             if mb == 0.0 and mc == 0.0:
@@ -641,9 +621,8 @@ def metacal_spectra(grids, sets, geometry, drawing, out, bad):
                         nyq_sum)
                 else:
                     nbad = _noise_path_offlattice(
-                        vals[s], pgrid, ex0[s, iy], ey0[s, iy], ewx[s, iy], ewy[s, iy],
-                        uratio[s, iy], use_uhat[i], kern[i], ph_n_x[i, s], ph_n_y[i, s, iy],
-                        out[tn, i], iy, row, mrow, lo, hi, nout, nyq_sum, erow)
+                        vals[s], uratio[s, iy], use_uhat[i], kern[i], ph_n_x[i, s],
+                        ph_n_y[i, s, iy], out[tn, i], iy, row, mrow, lo, hi, nout, nyq_sum)
                 if nbad:
                     bad[i] = True
 
@@ -774,82 +753,219 @@ def _noise_path_lattice(vals, vals_e, rot, kern, phx, phy, out, iy, jy, hmax, ro
 
 
 @nb.njit(cache=True, inline="always")
-def _psf_plane(grid, pg):
-    """Lanes 4, 5 (the PSF) of the interleaved grid as one contiguous (re, im) plane, for
-    the PSF-only gather (a 6 x 6 window is then 6 runs of 12 floats, not 36 pairs
-    strided by the 8-float nodes)."""
-    for ey in range(grid.shape[0]):
-        for ex in range(grid.shape[1]):
-            pg[ey, 2 * ex] = grid[ey, ex, 4]
-            pg[ey, 2 * ex + 1] = grid[ey, ex, 5]
+def _noise_path_offlattice(vals, uratio, use_uhat, kern, phx, phy, out, iy, row, mrow, lo, hi,
+                           nout, nyq_sum):
+    """``C conj(E) / |E|^2 K`` on one row, ``E = B(Q^T q)`` gathered with the set (lanes
+    6, 7: the rotated PSF's grid, :func:`_rotated_psf_lanes`), times the interpolant
+    ratio ``uratio`` (NaN: vanishing denominator) where ``use_uhat``.
 
-
-@nb.njit(cache=True, inline="always")
-def _gather_psf(g, y0, x0, wxt, wyt, ix):
-    """The PSF alone at point ``ix`` of a row table, from the contiguous PSF plane ``g``
-    (``(ey_n, 2 ex_n)`` float32, re and im adjacent: :func:`_psf_plane`); the sums of
-    the former lanes-4, 5 gather in the same order."""
-    w = KERNEL_WIDTH
-    a0 = a1 = np.float32(0.0)
-    b = np.uint64(2) * np.uint64(x0)
-    for r in range(w):
-        s0 = s1 = np.float32(0.0)
-        yy = np.uint64(y0) + np.uint64(r)
-        for c in range(w):
-            wc = wxt[c, ix]
-            s0 += wc * g[yy, b + np.uint64(2 * c)]
-            s1 += wc * g[yy, b + np.uint64(2 * c + 1)]
-        wr = wyt[r, ix]
-        a0 += wr * s0
-        a1 += wr * s1
-    return complex(a0, a1)
-
-
-@nb.njit(cache=True, inline="always")
-def _noise_path_offlattice(vals, grid, ex0, ey0, ewx, ewy, uratio, use_uhat, kern, phx, phy,
-                           out, iy, row, mrow, lo, hi, nout, nyq_sum, erow):
-    """``C conj(E) / |E|^2 K`` on one row, ``E = B(Q^T q)`` a second gather.
-
-    The gather's weights (``ex0``, ``ey0``, ``ewx``, ``ewy``) and the interpolant ratio
-    ``uratio`` (NaN: vanishing denominator) are the row's tables; ``erow`` (complex,
-    > hi) is scratch. The row's gathers come first, then the arithmetic as a
-    branch-free loop below Nyquist (like :func:`_image_path`: a vanishing ``E`` or
-    ratio is counted, and the object is zeroed by the caller) and the wrapping columns.
+    Like :func:`_image_path`: a branch-free loop below Nyquist (a vanishing ``E`` or
+    ratio is counted, and the object is zeroed by the caller), then the wrapping columns.
     """
     nbad = 0
-    for ix in range(lo, hi + 1):
-        erow[ix] = _gather_psf(grid, ey0[ix], ex0[ix], ewx, ewy, ix)
     top = min(hi, nout // 2 - 1)
     uy = np.uint64(iy)
     ur = np.uint64(row)
     for ix in range(lo, top + 1):
         u = np.uint64(ix)
-        e = erow[u]
-        den = e.real * e.real + e.imag * e.imag
-        z = e.conjugate() * (1.0 / den) * kern[uy, u]
+        z, den = _path_value(vals[uy, u, np.uint64(2)], vals[uy, u, np.uint64(3)],
+                             vals[uy, u, np.uint64(6)], vals[uy, u, np.uint64(7)],
+                             kern[uy, u], phx[u], phy)
         nbad += den == 0.0
         if use_uhat:
             ratio = uratio[u]
             nbad += ratio != ratio
             z *= ratio
-        c = complex(vals[uy, u, np.uint64(2)], vals[uy, u, np.uint64(3)])
-        out[ur, u] += c * z * phx[u] * phy
+        out[ur, u] += z
     for ix in range(max(lo, top + 1), hi + 1):
-        e = erow[ix]
-        den = e.real * e.real + e.imag * e.imag
+        z, den = _path_value(vals[iy, ix, 2], vals[iy, ix, 3], vals[iy, ix, 6],
+                             vals[iy, ix, 7], kern[iy, ix], phx[ix], phy)
         if den == 0.0:
             nbad += 1
             continue
-        z = e.conjugate() * (1.0 / den) * kern[iy, ix]
         if use_uhat:
             ratio = uratio[ix]
             if ratio != ratio:
                 nbad += 1
                 continue
             z *= ratio
-        _put_row(out, row, mrow, ix, nout, nyq_sum,
-                 complex(vals[iy, ix, 2], vals[iy, ix, 3]) * z * phx[ix] * phy)
+        _put_row(out, row, mrow, ix, nout, nyq_sum, z)
     return nbad
+
+
+@nb.njit(cache=True, inline="always")
+def _line_weights(t0, step, n, coeffs, first, wts):
+    """Kernel weights at ``t = t0 + step * l`` for ``l < n``: ``first[l]`` (the first
+    node) and ``wts[tap, 2 l]`` = ``wts[tap, 2 l + 1]`` (duplicated for the re, im
+    lanes of the passes), the polynomials of :func:`_weights` vectorised over ``l``."""
+    w = KERNEL_WIDTH
+    frac = np.empty(n)
+    for ll in range(n):
+        t = t0 + step * ll
+        j = np.ceil(t - 0.5 * w)
+        frac[ll] = t - j - 0.5 * w + 0.5
+        first[ll] = int(j)
+    for tap in range(w):
+        for ll in range(n):
+            x = frac[ll]
+            acc = coeffs[0, tap]
+            for d in range(1, POLY_TERMS):
+                acc = acc * x + coeffs[d, tap]
+            wts[tap, 2 * ll] = acc
+            wts[tap, 2 * ll + 1] = acc
+
+
+@nb.njit(cache=True, inline="always")
+def _pass_rows(src, first, wts, dst):
+    """``dst[r, :] = sum_t wts[t, 2 r] src[first[r] + t, :]``: rows from rows, one
+    weight set per output row (float32, re and im interleaved; contiguous axpys)."""
+    n = dst.shape[1]
+    for r in range(dst.shape[0]):
+        for t in range(KERNEL_WIDTH):
+            wt = wts[t, 2 * r]
+            row = np.uint64(first[r] + t)
+            for j in range(n):
+                dst[r, j] += wt * src[row, np.uint64(j)]
+
+
+@nb.njit(cache=True, inline="always")
+def _pass_shift(src, off, wts, dst):
+    """``dst[r, c] = sum_t wts[t, 2 r] src[r, c + off[r] + t]``: every row shifted by its
+    own ``off[r]`` nodes and interpolated with its own weights (float32 re/im pairs)."""
+    n = dst.shape[1]
+    for r in range(dst.shape[0]):
+        for t in range(KERNEL_WIDTH):
+            wt = wts[t, 2 * r]
+            s0 = np.uint64(2 * (off[r] + t))
+            for j in range(n):
+                dst[r, j] += wt * src[r, s0 + np.uint64(j)]
+
+
+@nb.njit(cache=True)
+def rotated_psf_sources(psf, factors, npad, poly, poly_pass, out):
+    """``out = psf / den``: the PSF stamps deapodised for the rotated PSF's passes.
+
+    ``den`` is the kernel's transform (a polynomial in ``(z / npad)^2``, ``poly`` for the
+    final gather, ``poly_pass`` for the passes) at the coordinate each pass of
+    :func:`_rotated_psf_lanes` interpolates its sources along: ``y``, ``z1x = x + a y``,
+    ``s1 z1x``, ``z2y = b s1 z1x + y``, and for the gather ``(s1 z1x, s2 z2y) = V x``;
+    positions relative to pixel (ny//2, nx//2) (:func:`engine_fourier._rotated_psf_half`).
+    """
+    n, py, px = psf.shape
+    for i in range(n):
+        a, b, s1, s2 = factors[i, 0], factors[i, 1], factors[i, 2], factors[i, 3]
+        for r in range(py):
+            y = float(r - py // 2)
+            for c in range(px):
+                z1x = (c - px // 2) + a * y
+                zx = s1 * z1x
+                z2y = b * zx + y
+                den = (_poly_sq(y, npad, poly_pass) * _poly_sq(z1x, npad, poly_pass)
+                       * _poly_sq(zx, npad, poly_pass) * _poly_sq(z2y, npad, poly_pass)
+                       * _poly_sq(zx, npad, poly) * _poly_sq(s2 * z2y, npad, poly))
+                out[i, r, c] = psf[i, r, c] / den
+
+
+@nb.njit(cache=True, inline="always")
+def _poly_sq(z, npad, poly):
+    """``poly`` (highest power first) at ``(z / npad)^2``, by Horner."""
+    u = (z / npad) ** 2
+    acc = poly[0]
+    for k in range(1, poly.shape[0]):
+        acc = acc * u + poly[k]
+    return acc
+
+
+@nb.njit(cache=True, inline="always")
+def _transpose(a):
+    """Contiguous transpose of a complex64 matrix, in 16 x 16 blocks."""
+    n0, n1 = a.shape
+    out = np.empty((n1, n0), a.dtype)
+    for i0 in range(0, n0, 16):
+        for j0 in range(0, n1, 16):
+            for i in range(i0, min(i0 + 16, n0)):
+                for j in range(j0, min(j0 + 16, n1)):
+                    out[j, i] = a[i, j]
+    return out
+
+
+@nb.njit(cache=True)
+def _rotated_psf_lanes(h0, factors, oy, ox, coeffs, grid):
+    """Lanes 6, 7 of an extended grid: the grid of the PSF rotated for fixnoise.
+
+    With ``Q = V P`` (:func:`engine_fourier._rotation_factors`; the lattice rotation P is
+    already applied to the PSF's pixels), node ``m`` of the rotated PSF's grid is
+    ``Ev(m) = H0(T1 Dx T2 Dy m)`` with ``T1 = [[1, 0], [a, 1]]``, ``Dx = diag(s1, 1)``,
+    ``T2 = [[1, b], [0, 1]]``, ``Dy = diag(1, s2)``: four 1-d interpolations of the half
+    plane ``h0`` (:func:`engine_fourier._rotated_psf_half`, deapodised for each), each
+    with weights constant along its lines: every column shifted by ``a m_x``; columns
+    mixed (scaling by ``s1``); every row shifted by ``b m_y``; rows mixed (``s2``). The
+    first two run on the transpose, the last two on the rows, so that every pass is a set
+    of contiguous single-precision axpys (:func:`_pass_shift`, :func:`_pass_rows`) and
+    one transpose is needed. The 2-d gathers of the sets then return ``B(Q^T q)`` in
+    lanes 6, 7 at their own points: the off-lattice noise path needs no gather of its own.
+    ``grid`` is float32 ``(ey_n, ex_n, NLANE)`` with k = 0 at ``(oy, ox)``.
+    """
+    w = KERNEL_WIDTH
+    a, b, s1, s2 = factors[0], factors[1], factors[2], factors[3]
+    npad = h0.shape[0]
+    nh = npad // 2
+    ey_n, ex_n = grid.shape[0], grid.shape[1]
+    ya, xa, xb = -oy, -ox, ex_n - 1 - ox
+    ny4 = ey_n
+    nx4 = ex_n
+    # Dy: rows of Ev from rows of H2 at s2 n_y (s2 > 0: first nodes increase)
+    i4 = np.empty(ny4, np.int64)
+    w4 = np.empty((w, 2 * ny4), np.float32)
+    _line_weights(s2 * ya, s2, ny4, coeffs, i4, w4)
+    r2a = i4[0]
+    nr = i4[ny4 - 1] + w - r2a  # rows of H2, H1', H1
+    i4 -= r2a
+    # T2: row r of H2 from row r of H1' at n_x + b n_y (one shift per row)
+    o2 = np.empty(nr, np.int64)
+    w2 = np.empty((w, 2 * nr), np.float32)
+    _line_weights(b * r2a, b, nr, coeffs, o2, w2)
+    c1a = xa + o2.min()  # columns of H1'
+    nc1 = xb + o2.max() + w - c1a
+    o2 -= o2.min()
+    # Dx: columns of H1' from columns of H1 at s1 n_x (s1 > 0)
+    i3 = np.empty(nc1, np.int64)
+    w3 = np.empty((w, 2 * nc1), np.float32)
+    _line_weights(s1 * c1a, s1, nc1, coeffs, i3, w3)
+    c0a = i3[0]  # columns of H1, H0
+    nc0 = i3[nc1 - 1] + w - c0a
+    i3 -= c0a
+    # T1: column c of H1 from column c of H0 at n_y + a n_x (one shift per column)
+    o1 = np.empty(nc0, np.int64)
+    w1 = np.empty((w, 2 * nc0), np.float32)
+    _line_weights(a * c0a, a, nc0, coeffs, o1, w1)
+    r0a = r2a + o1.min()
+    nr0 = r2a + nr - 1 + o1.max() + w - r0a
+    o1 -= o1.min()
+    # H0 (periodic, from the Hermitian half plane), stored by column
+    tx = np.empty(nc0, np.int64)
+    for c in range(nc0):
+        tx[c] = (c0a + c) % npad
+    h0t = np.empty((nc0, nr0), np.complex64)
+    for r in range(nr0):
+        yr = (r0a + r) % npad
+        ym = (-(r0a + r)) % npad
+        for c in range(nc0):
+            t = tx[c]
+            h0t[c, r] = h0[yr, t] if t <= nh else h0[ym, npad - t].conjugate()
+    h1t = np.zeros((nc0, nr), np.complex64)
+    _pass_shift(h0t.view(np.float32), o1, w1, h1t.view(np.float32))
+    h1pt = np.zeros((nc1, nr), np.complex64)
+    _pass_rows(h1t.view(np.float32), i3, w3, h1pt.view(np.float32))
+    h1p = _transpose(h1pt)
+    h2 = np.zeros((nr, nx4), np.complex64)
+    _pass_shift(h1p.view(np.float32), o2, w2, h2.view(np.float32))
+    ev = np.zeros((ny4, nx4), np.complex64)
+    _pass_rows(h2.view(np.float32), i4, w4, ev.view(np.float32))
+    for ey in range(ey_n):
+        for ex in range(ex_n):
+            grid[ey, ex, 6] = ev[ey, ex].real
+            grid[ey, ex, 7] = ev[ey, ex].imag
 
 
 @nb.njit(cache=True, inline="always")
