@@ -178,17 +178,25 @@ def test_per_object_failure_never_raises():
     np.testing.assert_allclose(out[:, ok], mcal.images[:2, ok], rtol=0, atol=1e-12)
 
 
+#: a pixel whose -90 degree PSF rotation is exactly [[1, -2], [1, -1]] in pixels: too
+#: skewed for the rotated PSF's passes, it takes the second-gather fallback
+SKEWED_PJAC = np.array([[-0.1531286, -0.06069524], [-0.21382384, 0.36695243]])
+
+
 def test_deterministic_and_batch_independent():
     """An object's images are bitwise the same alone, in any batch, in any order."""
     diag = noisy_batch(n=3)
-    rot = noisy_batch(jacobian=rotated_jacobian(), n=3, seed=12)
+    rot = noisy_batch(jacobian=rotated_jacobian(), n=2, seed=12)
+    skew = noisy_batch(jacobian=SKEWED_PJAC[:, ::-1].copy(), n=1, seed=13)
     # mixed geometries: weights reused between neighbours (diag, diag), recomputed at
-    # the change (rot), and the rotated WCS takes the second-gather noise path
+    # the change (rot); the rotated WCS takes the rotated PSF's passes, the skewed pixel
+    # the second-gather fallback (which widens the chunk's grids)
+    parts = (diag, rot, skew)
     mixed = StampBatch.from_arrays(
-        np.concatenate([diag.image, rot.image]), np.concatenate([diag.weight, rot.weight]),
-        np.concatenate([diag.psf, rot.psf]), jacobian=np.concatenate([diag.jacobian, rot.jacobian]),
-        row0=np.concatenate([diag.row0, rot.row0]), col0=np.concatenate([diag.col0, rot.col0]),
-        noise=np.concatenate([diag.noise, rot.noise]))
+        *(np.concatenate([getattr(p, f) for p in parts]) for f in ("image", "weight", "psf")),
+        jacobian=np.concatenate([p.jacobian for p in parts]),
+        row0=np.concatenate([p.row0 for p in parts]), col0=np.concatenate([p.col0 for p in parts]),
+        noise=np.concatenate([p.noise for p in parts]))
     for kernel in ("fitgauss", "symmetrize"):
         cfg = MetacalConfig(kernel=kernel, engine="fourier")
         a = get_metacal(mixed, cfg).images
@@ -209,9 +217,7 @@ def test_lattice_shortcut_only_for_signed_permutations():
     rot = np.array([[[0.0, -1.0], [1.0, 0.0]], [[0.0, 1.0], [-1.0, 0.0]],
                     [[1.0, -2.0], [1.0, -1.0]], [[0.3, -1.0], [1.0, 0.0]]])
     np.testing.assert_array_equal(_is_conformal_rotation(rot), [True, True, False, False])
-    # a pixel whose -90 degree PSF rotation is exactly [[1, -2], [1, -1]] in pixels
-    pjac = np.array([[-0.1531286, -0.06069524], [-0.21382384, 0.36695243]])
-    batch = noisy_batch(jacobian=pjac[:, ::-1].copy(), n=2, seed=5)
+    batch = noisy_batch(jacobian=SKEWED_PJAC[:, ::-1].copy(), n=2, seed=5)
     mcal = get_metacal(batch, MetacalConfig(engine="fourier"))
     assert np.all(mcal.flags == 0) and np.isfinite(mcal.images).all()
 

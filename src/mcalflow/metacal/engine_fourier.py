@@ -40,14 +40,21 @@ paths of a set and their PSF. The PSF rotated by ``Q`` for fixnoise needs no gat
 its own when ``Q`` is a lattice rotation (square pixels): a 90-degree rotation negates
 a shear, ``Q M(g) Q^T = M(-g)``, so ``B(Q^T M(-g)^T k) = B(M(g)^T Q^T k)``, the PSF
 already gathered for the image path of the same type at the output point ``Q^T k`` (on
-the output grid); otherwise (a sheared WCS) it is a second, PSF-only gather with its
-weights and interpolant ratio tabulated per row like the sets'. Interpolation weights
+the output grid). Otherwise (a sheared WCS) the rotated PSF gets a grid of its own,
+carried in the two free lanes of the interleaved grid so that the sets' gathers return it
+at their own points: ``Q = V P`` with P a lattice rotation (applied to the PSF's pixels,
+exactly) and ``V^T = [[1, 0], [a, 1]] diag(s1, 1) [[1, b], [0, 1]] diag(1, s2)`` near the
+identity, whose four factors are 1-d interpolations with weights constant along their
+lines (a separable shear decomposition: :func:`engine_fourier_nb._rotated_psf_lanes`);
+the PSF's transform for it is double precision, so B keeps its relative precision where
+it is small (1e-4 where B is 1e-6 of B(0), against 4e-3 from a float32 transform). A
+pixel too skewed for the passes (aspect ratio ~2) falls back to a second, PSF-only
+gather per point. The interpolant ratio is tabulated per row like the sets' weights.
+Interpolation weights
 depend only on the Jacobian and the drawn range and are reused between consecutive
 objects that share them (simulations, coadd cells): the same values either way, so
 batch composition does not change an object's bits. On a real WCS every object has its
-own Jacobian and the tables are rebuilt per object (vectorised: about a quarter of the
-k-space kernel on 51x51 stamps with a sheared WCS; the interpolant ratio of the off-lattice
-fixnoise path another fifth).
+own Jacobian and the tables are rebuilt per object (vectorised).
 
 *Precision.* The forward transforms and the output spectra / inverse transforms are
 single precision (complex64): rounding ~1e-7 relative, 2e-7 of the noise sigma in the
@@ -353,6 +360,18 @@ def _es_hat_poly(w: int, beta: float, degree: int = 12) -> np.ndarray:
     return fit.coef[::-1].copy()
 
 
+def _passes_fit(factors: np.ndarray, py: int, px: int, npad: int) -> np.ndarray:
+    """Per object: whether every pass of the rotated PSF reads its sources inside the
+    kernel's window (and ``phi_hat``'s fit), ``|z| < 0.45 npad`` for the coordinates of
+    :func:`engine_fourier_nb.rotated_psf_sources`, bounded over the stamp. False only for
+    a strongly skewed pixel (aspect ratio ~2 and beyond on 25-pixel PSF stamps)."""
+    a, b, s1, s2 = np.abs(factors).T
+    r = 0.5 * np.hypot(py, px)
+    z1 = (1 + a) * r
+    z2 = b * s1 * z1 + r
+    return np.maximum.reduce([z1, s1 * z1, z2, s2 * z2]) < 0.45 * npad
+
+
 def _rotated_psf_half(psf: np.ndarray, factors: np.ndarray, npad: int, w: int,
                       beta: float, beta_pass: float) -> np.ndarray:
     """Half planes whose four 1-d interpolations give the stamps ``psf`` (already rotated
@@ -361,8 +380,9 @@ def _rotated_psf_half(psf: np.ndarray, factors: np.ndarray, npad: int, w: int,
     The rfft2 of the PSF stamps divided by the transform of the kernel at the coordinate
     each of the four passes of :func:`engine_fourier_nb._rotated_psf_lanes` (kernel
     ``beta_pass``) and the final 2-d gather (``beta``) interpolate its sources along
-    (:func:`engine_fourier_nb.rotated_psf_sources`). Each pass then consumes its factor, so the gathers return ``B(Q^T q)`` of the stamp's
-    pixels (positions relative to pixel (ny//2, nx//2)). The transform is double
+    (:func:`engine_fourier_nb.rotated_psf_sources`). Each pass then consumes its factor,
+    so the gathers return ``B(Q^T q)`` of the stamp's pixels (positions relative to pixel
+    (ny//2, nx//2)). The transform is double
     precision, rounded to single after it: every value keeps its relative precision, so
     B stays accurate where it is small (float32 transforms leave ~1e-8 of B(0) there, up
     to 4e-3 of B near the maxk of a Kolmogorov PSF).
@@ -487,15 +507,15 @@ def _chunk(image, psf, jacobian, row0, col0, psf_row0, psf_col0, kernels, types,
     kreach = hmax * dk_out
     reach = np.abs(set_mt).sum(axis=3).max() * kreach
     oy = int(np.ceil(reach / dgrid)) + w // 2 + 2
-    neg = np.abs(set_mt[:, :, 0, 1]).max() * kreach
-    ox = int(np.ceil(neg / dgrid)) + w // 2 + 2
     rot_int = np.where(fused[:, None, None], np.round(rot_t), 0).astype(np.int64)
     # off-lattice fixnoise: the rotated PSF's own grid (lanes 6, 7 of the gathers), once
-    # per distinct PSF and rotation
+    # per distinct PSF and rotation; a pixel too skewed for its passes (their sources
+    # must stay inside the kernel's window) falls back to a second gather per point
     lattice, factors = _rotation_factors(rot)
     pass_beta, pass_coeffs = _es_kernel(w, POLY_DEGREE, PASS_BETA * w)
-    rotated = np.flatnonzero(~fused) if noise is not None else np.zeros(0, np.int64)
     rot_psf_index = np.full(n, -1, np.int64)
+    rotated = np.flatnonzero(~fused & _passes_fit(factors, py, px, npad)) \
+        if noise is not None else np.zeros(0, np.int64)
     if len(rotated):
         keys: dict = {}
         first = []
@@ -506,15 +526,18 @@ def _chunk(image, psf, jacobian, row0, col0, psf_row0, psf_col0, kernels, types,
             rot_psf_index[i] = j
         rot_half = _rotated_psf_half(_lattice_rotate(psf[first], lattice[first]),
                                      factors[first], npad, w, beta, pass_beta)
-        # every pass must read its sources inside the kernel's window (phi_hat's fit):
-        # true unless the WCS is absurdly skewed
-        a, b, s1, s2 = np.abs(factors[rotated]).T
-        r = 0.5 * np.hypot(py, px)
-        z1 = (1 + a) * r
-        z2 = b * s1 * z1 + r
-        ok[rotated] &= np.maximum.reduce([z1, s1 * z1, z2, s2 * z2]) < 0.45 * npad
     else:
         rot_half = np.zeros((1, npad, npad // 2 + 1), np.complex64)
+    # the drawn half plane has kx >= 0, so few negative-kx nodes are needed unless the
+    # rotated PSF is gathered separately
+    ox = oy
+    if noise is None or len(rotated) + fused.sum() == n:
+        neg = np.abs(set_mt[:, :, 0, 1]).max() * kreach
+        ox = int(np.ceil(neg / dgrid)) + w // 2 + 2
+    if noise is not None and len(rotated) + fused.sum() < n:  # the fallback reaches further
+        reach = (np.abs(rot_t)[:, None] @ np.abs(set_mt)).sum(axis=3).max() * kreach
+        oy = max(oy, int(np.ceil(reach / dgrid)) + w // 2 + 2)
+        ox = oy
 
     # interpolation weights depend on the Jacobian and drawn range only: reused from the
     # previous object when those are bitwise equal

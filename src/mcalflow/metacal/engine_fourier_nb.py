@@ -7,7 +7,8 @@ margin, so a gather is a plain ``w x w`` window with no wrapping or branches.
 
 Gathers are single precision, like the transforms they read: the three interleaved
 complex channels of a node (image, noise, PSF) are 6 contiguous floats of an 8-float
-lane block (``NLANE``; the last two are zero in the grid), so one gather serves both
+lane block (``NLANE``; the last two hold the rotated PSF of an off-lattice fixnoise), so
+one gather serves both
 paths of a set and its 8 sums are one 256-bit vector per tap; sums of 36 positive
 weights add ~1e-7 relative rounding, the same as the float32 FFTs. Weights are computed
 in double and stored in single; the per-point arithmetic (deconvolution, kernel, phases)
@@ -18,12 +19,9 @@ with a signed index numba emits a negative-index wraparound select per access (t
 value is not known to be >= 0 when it comes from a table), which keeps LLVM from
 vectorising or even schedules the tap loops poorly. Every such index is >= 0 by
 construction (the extended grids make every window lie inside them), so the values
-read are the same. The PSF-only gather of the off-lattice noise path reads a contiguous
-copy of the PSF channel (``_psf_plane``), not lanes 4, 5 of the 8-float nodes (2x faster
-with the unsigned offsets). With the row-wise noise-path arithmetic
-(:func:`_noise_path_offlattice`) the k-space kernel is 1.5x faster on a 51x51 sheared-WCS
-set and 1.4x axis-aligned; axis-aligned results are bitwise unchanged, off-lattice ones
-move by float32 rounding (FMA contraction: 6e-8 of the largest spectrum value).
+read are the same. Off the lattice, the noise path reads the rotated PSF from lanes 6, 7
+(:func:`_rotated_psf_lanes`: its grid by four 1-d passes); the fallback PSF-only gather of
+strongly skewed pixels reads a contiguous copy of the PSF channel (``_psf_plane``).
 
 *Vectorisation.* The kernel is compiled with LLVM's SLP (straight-line) vectoriser on,
 which numba leaves off by default (since numba #8705, over a miscompilation elsewhere):
@@ -50,9 +48,9 @@ from numba.core.compiler_lock import global_compiler_lock
 #: 15% faster but its 6e-5 image error, amplified 1/(2 step) in the response, biases m
 #: by 2.5e-4
 KERNEL_WIDTH = 6
-#: floats per grid node: image, noise, PSF (re, im each) and two zero lanes, so that a
-#: tap's sums are one 8-float vector; a point's gathered values keep the same layout and
-#: lanes 6, 7 receive the PSF rotated for fixnoise where it is off the pixel lattice
+#: floats per grid node: image, noise, PSF (re, im each) and the PSF rotated for fixnoise
+#: where it is off the pixel lattice (else zero or unused), so that a tap's sums are one
+#: 8-float vector; a point's gathered values keep the same layout
 NLANE = 8
 #: terms of the per-tap polynomial approximating the kernel (degree 8), a compile-time
 #: constant like the width: the Horner chain is then unrolled and the row tables'
@@ -205,6 +203,32 @@ def _row_weights(m0, m1, ky, h, dk_out, inv_d, coeffs, off, i0, frac, wt):
         frac[ix] = t - j - 0.5 * w + 0.5
         i0[ix] = int(j) + off
     _horner_rows(frac, 0, h, coeffs, wt)
+
+
+@nb.njit(cache=True, inline="always")
+def _rot_row_weights(mt, rot_t, ky, lo, hi, dk_out, inv_d, coeffs, ox, oy, x0, y0, fx, fy,
+                     wx, wy):
+    """Kernel weights of the rotated-PSF points ``p = Q^T M^T k`` along one output row.
+
+    ``x0[ix]``, ``y0[ix]`` are the first grid nodes (plus ``ox``, ``oy``) and ``wx[tap,
+    ix]``, ``wy[tap, ix]`` the weights at ``kx = ix dk_out`` for ``lo <= ix <= hi`` (the
+    row's points inside the PSF maxk); ``p`` is evaluated as ``Q^T (M^T k)``.
+    """
+    w = KERNEL_WIDTH
+    for ix in range(lo, hi + 1):
+        kx = ix * dk_out
+        qx = mt[0, 0] * kx + mt[0, 1] * ky
+        qy = mt[1, 0] * kx + mt[1, 1] * ky
+        tx = (rot_t[0, 0] * qx + rot_t[0, 1] * qy) * inv_d
+        ty = (rot_t[1, 0] * qx + rot_t[1, 1] * qy) * inv_d
+        jx = np.ceil(tx - 0.5 * w)
+        jy = np.ceil(ty - 0.5 * w)
+        fx[ix] = tx - jx - 0.5 * w + 0.5
+        fy[ix] = ty - jy - 0.5 * w + 0.5
+        x0[ix] = int(jx) + ox
+        y0[ix] = int(jy) + oy
+    _horner_rows(fx, lo, hi, coeffs, wx)
+    _horner_rows(fy, lo, hi, coeffs, wy)
 
 
 @nb.njit(cache=True, inline="always")
@@ -511,6 +535,7 @@ def metacal_spectra(grids, sets, geometry, drawing, out, bad):
     inv_d = 1.0 / dgrid
     rot_psf, rot_psf_index = grids.rot_psf, grids.rot_psf_index
     rot_factors = geometry.rot_factors
+    gathered = has_noise & ~fused & (rot_psf_index < 0)  # fallback: a second gather
     grid = np.zeros((ey_n, ex_n, NLANE), np.float32)  # lanes 6, 7: rotated PSF or zero
     gflat = grid.reshape(-1)
     grs = np.uint64(ex_n * NLANE)
@@ -534,8 +559,18 @@ def metacal_spectra(grids, sets, geometry, drawing, out, bad):
     rwx = np.empty((nsets, 2 * hmax + 1, w, hmax + 1), np.float32)
     rwy = np.empty((nsets, 2 * hmax + 1, w, hmax + 1), np.float32)
     # off-lattice noise path: the interpolant ratio, tabulated per row like the sets'
-    # weights (it depends on the geometry only)
+    # weights (it depends on the geometry only); for the fallback of pixels too skewed
+    # for the rotated PSF's passes, the weights of its second gather too
     uratio = np.ones((nsets, 2 * hmax + 1, hmax + 1))
+    nfb = 2 * hmax + 1 if gathered.any() else 1
+    ex0 = np.empty((nsets, nfb, hmax + 1), np.int64)
+    ey0 = np.empty((nsets, nfb, hmax + 1), np.int64)
+    efx = np.empty(hmax + 1)
+    efy = np.empty(hmax + 1)
+    ewx = np.empty((nsets, nfb, w, hmax + 1), np.float32)
+    ewy = np.empty((nsets, nfb, w, hmax + 1), np.float32)
+    pgrid = np.zeros((ey_n if gathered.any() else 1, 2 * ex_n), np.float32)
+    erow = np.empty(hmax + 1, np.complex128)
     # per set and row: the columns inside the PSF maxk circle
     rlo = np.zeros((nsets, 2 * hmax + 1), np.int64)
     rhi = np.zeros((nsets, 2 * hmax + 1), np.int64)
@@ -548,6 +583,8 @@ def metacal_spectra(grids, sets, geometry, drawing, out, bad):
         j = rot_psf_index[i]
         if j >= 0 and (i == 0 or j != rot_psf_index[i - 1]):  # else lanes 6, 7 hold it
             _rotated_psf_lanes(rot_psf[j], rot_factors[i], oy, ox, grids.pass_coeffs, grid)
+        if gathered[i]:
+            _psf_plane(grid, pgrid)
         h = half[i]
         new_weights = i == 0 or not same_geometry[i]
         kmax2 = maxk2[i]
@@ -560,12 +597,17 @@ def metacal_spectra(grids, sets, geometry, drawing, out, bad):
             _circle_rows(jinv_t[i], set_mt[i, s], kmax2, dk_out, h, hmax, rlo[s], rhi[s])
             # off-lattice noise path: ratio tables of whole rows (a range from the maxk
             # circle measured slower: the row loops vectorise from column 0)
-            if (new_weights and has_noise and set_noise_out[s] >= 0 and not fused[i]
-                    and use_uhat[i]):
+            if new_weights and has_noise and set_noise_out[s] >= 0 and not fused[i]:
                 for iy in range(hmax - h, hmax + h + 1):
-                    _uhat_ratio_row(set_mt[i, s], rot_t[i], (iy - hmax) * dk_out, 0, h,
-                                    dk_out, uhat_table, uhat_dk, uratio[s, iy], ujtab, uftab,
-                                    uvtab)
+                    ky = (iy - hmax) * dk_out
+                    if gathered[i]:
+                        _rot_row_weights(set_mt[i, s], rot_t[i], ky, 0, h, dk_out, inv_d,
+                                         coeffs, ox, oy, ex0[s, iy], ey0[s, iy], efx, efy,
+                                         ewx[s, iy], ewy[s, iy])
+                    if use_uhat[i]:
+                        _uhat_ratio_row(set_mt[i, s], rot_t[i], ky, 0, h, dk_out,
+                                        uhat_table, uhat_dk, uratio[s, iy], ujtab, uftab,
+                                        uvtab)
             ma, mb = set_mt[i, s, 0, 0], set_mt[i, s, 0, 1]
             mc, md = set_mt[i, s, 1, 0], set_mt[i, s, 1, 1]
             if mb == 0.0 and mc == 0.0:
@@ -619,6 +661,11 @@ def metacal_spectra(grids, sets, geometry, drawing, out, bad):
                         vals[s], vals[se], rot_index[i], kern[i], ph_n_x[i, s],
                         ph_n_y[i, s, iy], out[tn, i], iy, jy, hmax, row, mrow, lo, hi, nout,
                         nyq_sum)
+                elif gathered[i]:
+                    nbad = _noise_path_gathered(
+                        vals[s], pgrid, ex0[s, iy], ey0[s, iy], ewx[s, iy], ewy[s, iy],
+                        uratio[s, iy], use_uhat[i], kern[i], ph_n_x[i, s], ph_n_y[i, s, iy],
+                        out[tn, i], iy, row, mrow, lo, hi, nout, nyq_sum, erow)
                 else:
                     nbad = _noise_path_offlattice(
                         vals[s], uratio[s, iy], use_uhat[i], kern[i], ph_n_x[i, s],
@@ -794,14 +841,96 @@ def _noise_path_offlattice(vals, uratio, use_uhat, kern, phx, phy, out, iy, row,
 
 
 @nb.njit(cache=True, inline="always")
-def _line_weights(t0, step, n, coeffs, first, wts):
-    """Kernel weights at ``t = t0 + step * l`` for ``l < n``: ``first[l]`` (the first
-    node) and ``wts[tap, 2 l]`` = ``wts[tap, 2 l + 1]`` (duplicated for the re, im
-    lanes of the passes), the polynomials of :func:`_weights` vectorised over ``l``."""
+def _psf_plane(grid, pg):
+    """Lanes 4, 5 (the PSF) of the interleaved grid as one contiguous (re, im) plane, for
+    the PSF-only gather (a 6 x 6 window is then 6 runs of 12 floats, not 36 pairs
+    strided by the 8-float nodes)."""
+    for ey in range(grid.shape[0]):
+        for ex in range(grid.shape[1]):
+            pg[ey, 2 * ex] = grid[ey, ex, 4]
+            pg[ey, 2 * ex + 1] = grid[ey, ex, 5]
+
+
+@nb.njit(cache=True, inline="always")
+def _gather_psf(g, y0, x0, wxt, wyt, ix):
+    """The PSF alone at point ``ix`` of a row table, from the contiguous PSF plane ``g``
+    (``(ey_n, 2 ex_n)`` float32, re and im adjacent: :func:`_psf_plane`); the sums of
+    the former lanes-4, 5 gather in the same order."""
+    w = KERNEL_WIDTH
+    a0 = a1 = np.float32(0.0)
+    b = np.uint64(2) * np.uint64(x0)
+    for r in range(w):
+        s0 = s1 = np.float32(0.0)
+        yy = np.uint64(y0) + np.uint64(r)
+        for c in range(w):
+            wc = wxt[c, ix]
+            s0 += wc * g[yy, b + np.uint64(2 * c)]
+            s1 += wc * g[yy, b + np.uint64(2 * c + 1)]
+        wr = wyt[r, ix]
+        a0 += wr * s0
+        a1 += wr * s1
+    return complex(a0, a1)
+
+
+@nb.njit(cache=True, inline="always")
+def _noise_path_gathered(vals, grid, ex0, ey0, ewx, ewy, uratio, use_uhat, kern, phx, phy,
+                           out, iy, row, mrow, lo, hi, nout, nyq_sum, erow):
+    """``C conj(E) / |E|^2 K`` on one row, ``E = B(Q^T q)`` a second gather (the
+    fallback of :func:`_noise_path_offlattice` for pixels too skewed for the passes).
+
+    The gather's weights (``ex0``, ``ey0``, ``ewx``, ``ewy``) and the interpolant ratio
+    ``uratio`` (NaN: vanishing denominator) are the row's tables; ``erow`` (complex,
+    > hi) is scratch. The row's gathers come first, then the arithmetic as a
+    branch-free loop below Nyquist (like :func:`_image_path`: a vanishing ``E`` or
+    ratio is counted, and the object is zeroed by the caller) and the wrapping columns.
+    """
+    nbad = 0
+    for ix in range(lo, hi + 1):
+        erow[ix] = _gather_psf(grid, ey0[ix], ex0[ix], ewx, ewy, ix)
+    top = min(hi, nout // 2 - 1)
+    uy = np.uint64(iy)
+    ur = np.uint64(row)
+    for ix in range(lo, top + 1):
+        u = np.uint64(ix)
+        e = erow[u]
+        den = e.real * e.real + e.imag * e.imag
+        z = e.conjugate() * (1.0 / den) * kern[uy, u]
+        nbad += den == 0.0
+        if use_uhat:
+            ratio = uratio[u]
+            nbad += ratio != ratio
+            z *= ratio
+        c = complex(vals[uy, u, np.uint64(2)], vals[uy, u, np.uint64(3)])
+        out[ur, u] += c * z * phx[u] * phy
+    for ix in range(max(lo, top + 1), hi + 1):
+        e = erow[ix]
+        den = e.real * e.real + e.imag * e.imag
+        if den == 0.0:
+            nbad += 1
+            continue
+        z = e.conjugate() * (1.0 / den) * kern[iy, ix]
+        if use_uhat:
+            ratio = uratio[ix]
+            if ratio != ratio:
+                nbad += 1
+                continue
+            z *= ratio
+        _put_row(out, row, mrow, ix, nout, nyq_sum,
+                 complex(vals[iy, ix, 2], vals[iy, ix, 3]) * z * phx[ix] * phy)
+    return nbad
+
+
+@nb.njit(cache=True, inline="always")
+def _line_weights(start, step, n, coeffs, first, wts):
+    """Kernel weights at ``t = step (start + l)`` for ``l < n`` (``start`` an integer
+    node index: t depends on the node alone, not on where the range begins, so an
+    object's values do not depend on its batch): ``first[l]`` (the first node) and
+    ``wts[tap, 2 l]`` = ``wts[tap, 2 l + 1]`` (duplicated for the re, im lanes of the
+    passes), the polynomials of :func:`_weights` vectorised over ``l``."""
     w = KERNEL_WIDTH
     frac = np.empty(n)
     for ll in range(n):
-        t = t0 + step * ll
+        t = step * float(start + ll)
         j = np.ceil(t - 0.5 * w)
         frac[ll] = t - j - 0.5 * w + 0.5
         first[ll] = int(j)
@@ -917,28 +1046,28 @@ def _rotated_psf_lanes(h0, factors, oy, ox, coeffs, grid):
     # Dy: rows of Ev from rows of H2 at s2 n_y (s2 > 0: first nodes increase)
     i4 = np.empty(ny4, np.int64)
     w4 = np.empty((w, 2 * ny4), np.float32)
-    _line_weights(s2 * ya, s2, ny4, coeffs, i4, w4)
+    _line_weights(ya, s2, ny4, coeffs, i4, w4)
     r2a = i4[0]
     nr = i4[ny4 - 1] + w - r2a  # rows of H2, H1', H1
     i4 -= r2a
     # T2: row r of H2 from row r of H1' at n_x + b n_y (one shift per row)
     o2 = np.empty(nr, np.int64)
     w2 = np.empty((w, 2 * nr), np.float32)
-    _line_weights(b * r2a, b, nr, coeffs, o2, w2)
+    _line_weights(r2a, b, nr, coeffs, o2, w2)
     c1a = xa + o2.min()  # columns of H1'
     nc1 = xb + o2.max() + w - c1a
     o2 -= o2.min()
     # Dx: columns of H1' from columns of H1 at s1 n_x (s1 > 0)
     i3 = np.empty(nc1, np.int64)
     w3 = np.empty((w, 2 * nc1), np.float32)
-    _line_weights(s1 * c1a, s1, nc1, coeffs, i3, w3)
+    _line_weights(c1a, s1, nc1, coeffs, i3, w3)
     c0a = i3[0]  # columns of H1, H0
     nc0 = i3[nc1 - 1] + w - c0a
     i3 -= c0a
     # T1: column c of H1 from column c of H0 at n_y + a n_x (one shift per column)
     o1 = np.empty(nc0, np.int64)
     w1 = np.empty((w, 2 * nc0), np.float32)
-    _line_weights(a * c0a, a, nc0, coeffs, o1, w1)
+    _line_weights(c0a, a, nc0, coeffs, o1, w1)
     r0a = r2a + o1.min()
     nr0 = r2a + nr - 1 + o1.max() + w - r0a
     o1 -= o1.min()
