@@ -23,7 +23,7 @@ from mcalflow.stamps import StampBatch
 #: Bump it with any change that moves them, however little (engine, estimators, flags,
 #: defaults): it is part of every catalog part's identity and of ``run.json``, so a run is
 #: never resumed, or summarized, with parts measured by two versions.
-NUMERICS_VERSION = 3
+NUMERICS_VERSION = 4
 
 
 def measure_batch(batch: StampBatch, config: MetacalConfig | None = None) -> pa.Table:
@@ -50,28 +50,33 @@ def measure_types(batch: StampBatch, mcal: MetacalImages, config: MetacalConfig)
     """Estimator results for every type of ``config.types``: ``{type: result dict}``.
 
     ``noshear`` is measured first and the sheared types start from its result
-    (:func:`sheared_start`): an iterative estimator then only has the step-sized
-    difference to iterate away, to the same fixed point (``am``: ~9.3 iterations instead
-    of ~12.3 at S/N 20-50; it converges linearly, so starting closer saves only a few).
+    (:func:`sheared_start`), the second of a pair (1m, 2m) from the extrapolation through
+    noshear and the first (:func:`mirrored_start`): an iterative estimator then only has
+    the step-sized difference to iterate away, to the same fixed point (``am``: ~9.3
+    iterations instead of ~12.3 at S/N 20-50 for 1p, 2p; it converges linearly, so
+    starting closer saves only a few).
     """
     k = mcal.kernels
     todo = np.flatnonzero(mcal.flags == 0)
     jac, row0, col0 = batch.jacobian[todo], batch.row0[todo], batch.col0[todo]
     kmom = (k.Irr[todo], k.Irc[todo], k.Icc[todo])
     out = {}
-    noshear = None
+    done: dict[tuple[float, float], dict] = {}  # results by applied shear
     for t in sorted(config.types, key=lambda name: name != "noshear"):
         res = _empty(len(batch))
         if len(todo):
             start = None
-            if noshear is not None:
-                g = tuple(config.step * s for s in TYPE_SHEARS[t])
+            g = tuple(config.step * s for s in TYPE_SHEARS[t])
+            noshear = done.get((0.0, 0.0))
+            if noshear is not None and g != (0.0, 0.0):
                 start = sheared_start(noshear, g, jac, row0, col0, kmom)
+                opposite = done.get((-g[0] + 0.0, -g[1] + 0.0))
+                if opposite is not None:
+                    start = mirrored_start(noshear, opposite, start)
             sub = run_estimator(config.estimator, mcal.image(t)[todo], mcal.weight[todo],
                                 jac, row0, col0, kmom, wmom_fwhm=config.wmom_fwhm,
                                 start=start)
-            if t == "noshear":
-                noshear = sub
+            done[g] = sub
             for key in res:
                 res[key][todo] = sub[key]
         res["T_ratio"] = res["T"] / k.T
@@ -132,6 +137,22 @@ def sheared_start(
         dc = (-j10 * w[:, 0] + j00 * w[:, 1]) / det
     return {"Irr": M[:, 1, 1] + Kr, "Irc": M[:, 0, 1] + Kc, "Icc": M[:, 0, 0] + Kx,
             "row": row0 + dr, "col": col0 + dc, "flags": res["flags"]}
+
+
+def mirrored_start(noshear: dict[str, np.ndarray], opposite: dict[str, np.ndarray],
+                   start: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """The start of a type whose opposite shear is measured (1m after 1p): ``2 noshear -
+    opposite``, the linear extrapolation through both results, which already holds the
+    object's own response (~1.5 fewer ``am`` iterations than :func:`sheared_start`).
+
+    Objects where either result is flagged keep ``start``; a start that is not a valid
+    weight (not positive definite, too far) is the estimator's to refuse, as any start.
+    """
+    ok = (noshear["flags"] == 0) & (opposite["flags"] == 0)
+    out = dict(start)
+    for key in ("Irr", "Irc", "Icc", "row", "col"):
+        out[key] = np.where(ok, 2.0 * noshear[key] - opposite[key], start[key])
+    return out
 
 
 def build_table(batch: StampBatch, mcal: MetacalImages, config: MetacalConfig) -> pa.Table:

@@ -374,8 +374,9 @@ def _passes_fit(factors: np.ndarray, py: int, px: int, npad: int) -> np.ndarray:
 
 def _rotated_psf_half(psf: np.ndarray, factors: np.ndarray, npad: int, w: int,
                       beta: float, beta_pass: float) -> np.ndarray:
-    """Half planes whose four 1-d interpolations give the stamps ``psf`` (already rotated
-    by the lattice part P of ``Q = V P``) rotated by ``V``.
+    """Half planes (transposed: ``(N, npad // 2 + 1, npad)``) whose four 1-d
+    interpolations give the stamps ``psf`` (already rotated by the lattice part P of
+    ``Q = V P``) rotated by ``V``.
 
     The rfft2 of the PSF stamps divided by the transform of the kernel at the coordinate
     each of the four passes of :func:`engine_fourier_nb._rotated_psf_lanes` (kernel
@@ -390,7 +391,9 @@ def _rotated_psf_half(psf: np.ndarray, factors: np.ndarray, npad: int, w: int,
     src = np.empty(psf.shape)
     rotated_psf_sources(psf, np.asarray(factors, np.float64), npad,
                         _es_hat_poly(w, beta), _es_hat_poly(w, beta_pass), src)
-    return _padded_rfft2(src, npad).astype(np.complex64)
+    # transposed (kx first): the passes read columns of the half plane
+    return np.ascontiguousarray(np.transpose(_padded_rfft2(src, npad), (0, 2, 1)),
+                                dtype=np.complex64)
 
 
 def _ring_maxk(arr: np.ndarray) -> np.ndarray:
@@ -527,7 +530,7 @@ def _chunk(image, psf, jacobian, row0, col0, psf_row0, psf_col0, kernels, types,
         rot_half = _rotated_psf_half(_lattice_rotate(psf[first], lattice[first]),
                                      factors[first], npad, w, beta, pass_beta)
     else:
-        rot_half = np.zeros((1, npad, npad // 2 + 1), np.complex64)
+        rot_half = np.zeros((1, npad // 2 + 1, npad), np.complex64)
     # the drawn half plane has kx >= 0, so few negative-kx nodes are needed unless the
     # rotated PSF is gathered separately
     ox = oy

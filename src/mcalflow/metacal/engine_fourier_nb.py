@@ -368,8 +368,8 @@ class Grids(NamedTuple):
         slower).
     coeffs : float64 (POLY_TERMS, w)
         Polynomial coefficients of the interpolation kernel (highest power first).
-    rot_psf : complex64 (R, Np, Np // 2 + 1)
-        Half planes of the PSFs rotated for an off-lattice fixnoise
+    rot_psf : complex64 (R, Np // 2 + 1, Np)
+        Half planes (transposed: kx first) of the PSFs rotated for an off-lattice fixnoise
         (:func:`engine_fourier._rotated_psf_half`); object ``i`` reads
         ``rot_psf[rot_psf_index[i]]`` (-1: none, the noise path is on the lattice or absent).
     rot_psf_index : int64 (N,)
@@ -1037,7 +1037,7 @@ def _rotated_psf_lanes(h0, factors, oy, ox, coeffs, grid):
     """
     w = KERNEL_WIDTH
     a, b, s1, s2 = factors[0], factors[1], factors[2], factors[3]
-    npad = h0.shape[0]
+    npad = h0.shape[1]
     nh = npad // 2
     ey_n, ex_n = grid.shape[0], grid.shape[1]
     ya, xa, xb = -oy, -ox, ex_n - 1 - ox
@@ -1071,17 +1071,24 @@ def _rotated_psf_lanes(h0, factors, oy, ox, coeffs, grid):
     r0a = r2a + o1.min()
     nr0 = r2a + nr - 1 + o1.max() + w - r0a
     o1 -= o1.min()
-    # H0 (periodic, from the Hermitian half plane), stored by column
-    tx = np.empty(nc0, np.int64)
-    for c in range(nc0):
-        tx[c] = (c0a + c) % npad
-    h0t = np.empty((nc0, nr0), np.complex64)
+    # H0 (periodic, from the Hermitian half plane h0t, stored by kx), by column: runs of
+    # a column of h0t, reversed and conjugated for kx < 0
+    ridx = np.empty(nr0, np.int64)
+    rmir = np.empty(nr0, np.int64)
     for r in range(nr0):
-        yr = (r0a + r) % npad
-        ym = (-(r0a + r)) % npad
-        for c in range(nc0):
-            t = tx[c]
-            h0t[c, r] = h0[yr, t] if t <= nh else h0[ym, npad - t].conjugate()
+        ridx[r] = (r0a + r) % npad
+        rmir[r] = (-(r0a + r)) % npad
+    h0t = np.empty((nc0, nr0), np.complex64)
+    for c in range(nc0):
+        t = (c0a + c) % npad
+        if t <= nh:
+            src = h0[t]
+            for r in range(nr0):
+                h0t[c, r] = src[ridx[r]]
+        else:
+            src = h0[npad - t]
+            for r in range(nr0):
+                h0t[c, r] = src[rmir[r]].conjugate()
     h1t = np.zeros((nc0, nr), np.complex64)
     _pass_shift(h0t.view(np.float32), o1, w1, h1t.view(np.float32))
     h1pt = np.zeros((nc1, nr), np.complex64)
