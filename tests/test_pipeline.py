@@ -343,6 +343,8 @@ def test_local_workers_keep_freed_memory():
 def test_cluster_closes_in_the_background_while_outputs_are_written(meds_path, tmp_path):
     """run_survey hands the cluster back once measured (the CLI closes it in a thread
     while the figure is drawn); the outputs are written all the same."""
+    import dask
+
     from mcalflow.pipeline.cluster import StartingClient
 
     calls = []
@@ -352,11 +354,14 @@ def test_cluster_closes_in_the_background_while_outputs_are_written(meds_path, t
         def close():
             calls.append(os.path.exists(tmp_path / "run" / "sums.nc"))
             starting.close_in_background()
+            # Dask's default scheduler is released before the outputs are written (xarray
+            # asks for it), not whenever the closing thread gets there
+            calls.append(dask.config.get("scheduler", None))
 
         spec = RunSpec(inputs=[meds_path], out=str(tmp_path / "run"), config=MetacalConfig(seed=3),
                        cuts=CUTS, npatch=6, batch_size=16)
         result = run_survey(spec, client=client, progress=False, after_measuring=close)
-    assert calls == [False]  # called once, before the outputs
+    assert calls == [False, None]  # called once, before the outputs
     assert client.status == "closed"
     assert_sums_equal(result.sums, ShearSums.open(tmp_path / "run" / "sums.nc"))
     assert os.path.exists(tmp_path / "run" / "summary.png")

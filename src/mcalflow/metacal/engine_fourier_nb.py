@@ -979,8 +979,13 @@ def rotated_psf_sources(psf, factors, npad, poly, poly_pass, out):
     :func:`_rotated_psf_lanes` interpolates its sources along: ``y``, ``z1x = x + a y``,
     ``s1 z1x``, ``z2y = b s1 z1x + y``, and for the gather ``(s1 z1x, s2 z2y) = V x``;
     positions relative to pixel (ny//2, nx//2) (:func:`engine_fourier._rotated_psf_half`).
+    Each polynomial runs over a whole row of pixels at once (it vectorises).
     """
     n, py, px = psf.shape
+    z = np.empty((6, px))
+    den = np.empty(px)
+    u = np.empty(px)
+    acc = np.empty(px)
     for i in range(n):
         a, b, s1, s2 = factors[i, 0], factors[i, 1], factors[i, 2], factors[i, 3]
         for r in range(py):
@@ -989,20 +994,33 @@ def rotated_psf_sources(psf, factors, npad, poly, poly_pass, out):
                 z1x = (c - px // 2) + a * y
                 zx = s1 * z1x
                 z2y = b * zx + y
-                den = (_poly_sq(y, npad, poly_pass) * _poly_sq(z1x, npad, poly_pass)
-                       * _poly_sq(zx, npad, poly_pass) * _poly_sq(z2y, npad, poly_pass)
-                       * _poly_sq(zx, npad, poly) * _poly_sq(s2 * z2y, npad, poly))
-                out[i, r, c] = psf[i, r, c] / den
+                z[0, c] = y
+                z[1, c] = z1x
+                z[2, c] = zx
+                z[3, c] = z2y
+                z[4, c] = zx
+                z[5, c] = s2 * z2y
+            den[:] = 1.0
+            for f in range(6):
+                _poly_row(z[f], npad, poly_pass if f < 4 else poly, den, u, acc)
+            for c in range(px):
+                out[i, r, c] = psf[i, r, c] / den[c]
 
 
 @nb.njit(cache=True, inline="always")
-def _poly_sq(z, npad, poly):
-    """``poly`` (highest power first) at ``(z / npad)^2``, by Horner."""
-    u = (z / npad) ** 2
-    acc = poly[0]
+def _poly_row(z, npad, poly, den, u, acc):
+    """``den *= poly((z / npad)^2)`` along a row (Horner, the row innermost; ``u``,
+    ``acc`` scratch of the row's length)."""
+    n = z.shape[0]
+    for c in range(n):
+        u[c] = (z[c] / npad) ** 2
+        acc[c] = poly[0]
     for k in range(1, poly.shape[0]):
-        acc = acc * u + poly[k]
-    return acc
+        pk = poly[k]
+        for c in range(n):
+            acc[c] = acc[c] * u[c] + pk
+    for c in range(n):
+        den[c] *= acc[c]
 
 
 @nb.njit(cache=True, inline="always")

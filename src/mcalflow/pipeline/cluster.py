@@ -502,12 +502,19 @@ class StartingClient:
         return self._client
 
     def close_in_background(self) -> None:
-        """Start closing the client and its cluster in a thread, for a caller whose
-        remaining work needs no cluster (the run's outputs and figure overlap the
+        """Close the client, then start closing its cluster in a thread, for a caller
+        whose remaining work needs no cluster (the run's outputs and figure overlap the
         workers' shutdown); leaving the context manager waits for it."""
         self._thread.join()
         if self._error is not None or self._closer is not None:
             return
+        # the client closes here, in the caller's thread, and with it Dask's default-
+        # scheduler setting: closed in the thread, it raced the caller's own use of Dask's
+        # (global) configuration: xarray asks for the scheduler while writing sums.nc
+        # ("Requested dask.distributed scheduler but no Client active"), and a restore
+        # after another client's set left 'dask.distributed' with no client. Only the
+        # cluster's shutdown, the slow part, overlaps (closing the client again is a no-op)
+        self._client.close()
         self._closer = threading.Thread(target=self._manager.__exit__, args=(None, None, None),
                                         name="mcalflow-cluster-close", daemon=True)
         self._closer.start()
