@@ -383,10 +383,9 @@ def _rotated_psf_half(psf: np.ndarray, factors: np.ndarray, npad: int, w: int,
     ``beta_pass``) and the final 2-d gather (``beta``) interpolate its sources along
     (:func:`engine_fourier_nb.rotated_psf_sources`). Each pass then consumes its factor,
     so the gathers return ``B(Q^T q)`` of the stamp's pixels (positions relative to pixel
-    (ny//2, nx//2)). The transform is double
-    precision, rounded to single after it: every value keeps its relative precision, so
-    B stays accurate where it is small (float32 transforms leave ~1e-8 of B(0) there, up
-    to 4e-3 of B near the maxk of a Kolmogorov PSF).
+    (ny//2, nx//2)). The transform is double precision, rounded to single after it: every
+    value keeps its relative precision, so B stays accurate where it is small (a float32
+    transform leaves ~1e-8 of B(0) there: 4e-3 of B near the maxk of a Kolmogorov PSF).
     """
     src = np.empty(psf.shape)
     rotated_psf_sources(psf, np.asarray(factors, np.float64), npad,
