@@ -279,7 +279,7 @@ ENGINE_STAGES = {
     "_kernel_spectrum": "kernel spectrum",
     "metacal_spectra": "k-space kernel (gathers)",
     "_unique_stamps": "PSF dedup",
-    "_rotated_psf_half": "rotated PSF transform (fixnoise)",
+    "_rotated_psf_half": "rotated PSF (fixnoise)",
 }
 
 
