@@ -275,3 +275,20 @@ def test_rotated_psf_grid_is_the_dtft_of_the_rotated_psf(angle, g, shape):
     assert small.sum() > 50
     rel = np.abs(got - want)[small] / np.abs(want[small])
     assert rel.max() < 1e-3, rel.max()
+
+
+def test_rotated_psf_passes_match_the_second_gather(monkeypatch):
+    """The two ways of the off-lattice noise path, the rotated PSF's passes (lanes 6, 7)
+    and the per-point second gather (the fallback of skewed pixels), give the same
+    images: each is exact to ~1e-5 of the noise sigma."""
+    from mcalflow.metacal import engine_fourier as ef
+
+    batch = noisy_batch(jacobian=rotated_jacobian(angle_deg=120.0, g1=0.03, g2=-0.02), n=6,
+                        seed=21)
+    cfg = MetacalConfig(engine="fourier")
+    passes = get_metacal(batch, cfg)
+    monkeypatch.setattr(ef, "_passes_fit", lambda factors, *a: np.zeros(len(factors), bool))
+    gathered = get_metacal(batch, cfg)
+    assert np.all(passes.flags == 0) and np.all(gathered.flags == 0)
+    diff = np.abs(passes.images - gathered.images).max() / SIGMA
+    assert 0 < diff < 5e-5, diff
