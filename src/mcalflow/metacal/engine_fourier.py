@@ -519,13 +519,10 @@ def _chunk(image, psf, jacobian, row0, col0, psf_row0, psf_col0, kernels, types,
     rotated = np.flatnonzero(~fused & _passes_fit(factors, py, px, npad)) \
         if noise is not None else np.zeros(0, np.int64)
     if len(rotated):
-        keys: dict = {}
-        first = []
-        for i in rotated:
-            j = keys.setdefault((psf_index[i], rot[i].tobytes()), len(keys))
-            if j == len(first):
-                first.append(i)
-            rot_psf_index[i] = j
+        # one grid per distinct (PSF, rotation)
+        first, rot_psf_index[rotated] = _unique_stamps(np.concatenate(
+            [psf_index[rotated, None].astype(np.float64), rot[rotated].reshape(-1, 4)], axis=1))
+        first = rotated[first]
         rot_half = _rotated_psf_half(_lattice_rotate(psf[first], lattice[first]),
                                      factors[first], npad, w, beta, pass_beta)
     else:

@@ -924,9 +924,8 @@ def _noise_path_gathered(vals, grid, ex0, ey0, ewx, ewy, uratio, use_uhat, kern,
 def _line_weights(start, step, n, coeffs, first, wts):
     """Kernel weights at ``t = step (start + l)`` for ``l < n`` (``start`` an integer
     node index: t depends on the node alone, not on where the range begins, so an
-    object's values do not depend on its batch): ``first[l]`` (the first node) and
-    ``wts[tap, 2 l]`` = ``wts[tap, 2 l + 1]`` (duplicated for the re, im lanes of the
-    passes), the polynomials of :func:`_weights` vectorised over ``l``."""
+    object's values do not depend on its batch): ``first[l]``, the first node, and
+    ``wts[tap, l]`` (:func:`_horner_rows`)."""
     w = KERNEL_WIDTH
     frac = np.empty(n)
     for ll in range(n):
@@ -934,24 +933,17 @@ def _line_weights(start, step, n, coeffs, first, wts):
         j = np.ceil(t - 0.5 * w)
         frac[ll] = t - j - 0.5 * w + 0.5
         first[ll] = int(j)
-    for tap in range(w):
-        for ll in range(n):
-            x = frac[ll]
-            acc = coeffs[0, tap]
-            for d in range(1, POLY_TERMS):
-                acc = acc * x + coeffs[d, tap]
-            wts[tap, 2 * ll] = acc
-            wts[tap, 2 * ll + 1] = acc
+    _horner_rows(frac, 0, n - 1, coeffs, wts)
 
 
 @nb.njit(cache=True, inline="always")
 def _pass_rows(src, first, wts, dst):
-    """``dst[r, :] = sum_t wts[t, 2 r] src[first[r] + t, :]``: rows from rows, one
+    """``dst[r, :] = sum_t wts[t, r] src[first[r] + t, :]``: rows from rows, one
     weight set per output row (float32, re and im interleaved; contiguous axpys)."""
     n = dst.shape[1]
     for r in range(dst.shape[0]):
         for t in range(KERNEL_WIDTH):
-            wt = wts[t, 2 * r]
+            wt = wts[t, r]
             row = np.uint64(first[r] + t)
             for j in range(n):
                 dst[r, j] += wt * src[row, np.uint64(j)]
@@ -959,12 +951,12 @@ def _pass_rows(src, first, wts, dst):
 
 @nb.njit(cache=True, inline="always")
 def _pass_shift(src, off, wts, dst):
-    """``dst[r, c] = sum_t wts[t, 2 r] src[r, c + off[r] + t]``: every row shifted by its
+    """``dst[r, c] = sum_t wts[t, r] src[r, c + off[r] + t]``: every row shifted by its
     own ``off[r]`` nodes and interpolated with its own weights (float32 re/im pairs)."""
     n = dst.shape[1]
     for r in range(dst.shape[0]):
         for t in range(KERNEL_WIDTH):
-            wt = wts[t, 2 * r]
+            wt = wts[t, r]
             s0 = np.uint64(2 * (off[r] + t))
             for j in range(n):
                 dst[r, j] += wt * src[r, s0 + np.uint64(j)]
@@ -1036,7 +1028,9 @@ def _transpose(a):
     return out
 
 
-@nb.njit(cache=True)
+# inlined: compiled as a function of its own, its float32 bits depended on whether a
+# process first compiled it from metacal_spectra or on its own (2.4e-7 apart)
+@nb.njit(cache=True, inline="always")
 def _rotated_psf_lanes(h0, factors, oy, ox, coeffs, grid):
     """Lanes 6, 7 of an extended grid: the grid of the PSF rotated for fixnoise.
 
@@ -1063,28 +1057,28 @@ def _rotated_psf_lanes(h0, factors, oy, ox, coeffs, grid):
     nx4 = ex_n
     # Dy: rows of Ev from rows of H2 at s2 n_y (s2 > 0: first nodes increase)
     i4 = np.empty(ny4, np.int64)
-    w4 = np.empty((w, 2 * ny4), np.float32)
+    w4 = np.empty((w, ny4), np.float32)
     _line_weights(ya, s2, ny4, coeffs, i4, w4)
     r2a = i4[0]
     nr = i4[ny4 - 1] + w - r2a  # rows of H2, H1', H1
     i4 -= r2a
     # T2: row r of H2 from row r of H1' at n_x + b n_y (one shift per row)
     o2 = np.empty(nr, np.int64)
-    w2 = np.empty((w, 2 * nr), np.float32)
+    w2 = np.empty((w, nr), np.float32)
     _line_weights(r2a, b, nr, coeffs, o2, w2)
     c1a = xa + o2.min()  # columns of H1'
     nc1 = xb + o2.max() + w - c1a
     o2 -= o2.min()
     # Dx: columns of H1' from columns of H1 at s1 n_x (s1 > 0)
     i3 = np.empty(nc1, np.int64)
-    w3 = np.empty((w, 2 * nc1), np.float32)
+    w3 = np.empty((w, nc1), np.float32)
     _line_weights(c1a, s1, nc1, coeffs, i3, w3)
     c0a = i3[0]  # columns of H1, H0
     nc0 = i3[nc1 - 1] + w - c0a
     i3 -= c0a
     # T1: column c of H1 from column c of H0 at n_y + a n_x (one shift per column)
     o1 = np.empty(nc0, np.int64)
-    w1 = np.empty((w, 2 * nc0), np.float32)
+    w1 = np.empty((w, nc0), np.float32)
     _line_weights(c0a, a, nc0, coeffs, o1, w1)
     r0a = r2a + o1.min()
     nr0 = r2a + nr - 1 + o1.max() + w - r0a
