@@ -23,7 +23,7 @@ from mcalflow.stamps import StampBatch
 #: Bump it with any change that moves them, however little (engine, estimators, flags,
 #: defaults): it is part of every catalog part's identity and of ``run.json``, so a run is
 #: never resumed, or summarized, with parts measured by two versions.
-NUMERICS_VERSION = 4
+NUMERICS_VERSION = 5
 
 
 def measure_batch(batch: StampBatch, config: MetacalConfig | None = None) -> pa.Table:

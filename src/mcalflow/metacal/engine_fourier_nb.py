@@ -570,7 +570,6 @@ def metacal_spectra(grids, sets, geometry, drawing, out, bad):
     ewx = np.empty((nsets, nfb, w, hmax + 1), np.float32)
     ewy = np.empty((nsets, nfb, w, hmax + 1), np.float32)
     pgrid = np.zeros((ey_n if gathered.any() else 1, 2 * ex_n), np.float32)
-    erow = np.empty(hmax + 1, np.complex128)
     # per set and row: the columns inside the PSF maxk circle
     rlo = np.zeros((nsets, 2 * hmax + 1), np.int64)
     rhi = np.zeros((nsets, 2 * hmax + 1), np.int64)
@@ -661,12 +660,10 @@ def metacal_spectra(grids, sets, geometry, drawing, out, bad):
                         vals[s], vals[se], rot_index[i], kern[i], ph_n_x[i, s],
                         ph_n_y[i, s, iy], out[tn, i], iy, jy, hmax, row, mrow, lo, hi, nout,
                         nyq_sum)
-                elif gathered[i]:
-                    nbad = _noise_path_gathered(
-                        vals[s], pgrid, ex0[s, iy], ey0[s, iy], ewx[s, iy], ewy[s, iy],
-                        uratio[s, iy], use_uhat[i], kern[i], ph_n_x[i, s], ph_n_y[i, s, iy],
-                        out[tn, i], iy, row, mrow, lo, hi, nout, nyq_sum, erow)
                 else:
+                    if gathered[i]:
+                        _gather_rotated_row(vals[s, iy], pgrid, ex0[s, iy], ey0[s, iy],
+                                            ewx[s, iy], ewy[s, iy], lo, hi)
                     nbad = _noise_path_offlattice(
                         vals[s], uratio[s, iy], use_uhat[i], kern[i], ph_n_x[i, s],
                         ph_n_y[i, s, iy], out[tn, i], iy, row, mrow, lo, hi, nout, nyq_sum)
@@ -802,9 +799,10 @@ def _noise_path_lattice(vals, vals_e, rot, kern, phx, phy, out, iy, jy, hmax, ro
 @nb.njit(cache=True, inline="always")
 def _noise_path_offlattice(vals, uratio, use_uhat, kern, phx, phy, out, iy, row, mrow, lo, hi,
                            nout, nyq_sum):
-    """``C conj(E) / |E|^2 K`` on one row, ``E = B(Q^T q)`` gathered with the set (lanes
-    6, 7: the rotated PSF's grid, :func:`_rotated_psf_lanes`), times the interpolant
-    ratio ``uratio`` (NaN: vanishing denominator) where ``use_uhat``.
+    """``C conj(E) / |E|^2 K`` on one row, ``E = B(Q^T q)`` in lanes 6, 7 of the set's
+    values (gathered with the set from the rotated PSF's grid, :func:`_rotated_psf_lanes`,
+    or by :func:`_gather_rotated_row`), times the interpolant ratio ``uratio`` (NaN:
+    vanishing denominator) where ``use_uhat``.
 
     Like :func:`_image_path`: a branch-free loop below Nyquist (a vanishing ``E`` or
     ratio is counted, and the object is zeroed by the caller), then the wrapping columns.
@@ -873,51 +871,15 @@ def _gather_psf(g, y0, x0, wxt, wyt, ix):
 
 
 @nb.njit(cache=True, inline="always")
-def _noise_path_gathered(vals, grid, ex0, ey0, ewx, ewy, uratio, use_uhat, kern, phx, phy,
-                           out, iy, row, mrow, lo, hi, nout, nyq_sum, erow):
-    """``C conj(E) / |E|^2 K`` on one row, ``E = B(Q^T q)`` a second gather (the
-    fallback of :func:`_noise_path_offlattice` for pixels too skewed for the passes).
-
-    The gather's weights (``ex0``, ``ey0``, ``ewx``, ``ewy``) and the interpolant ratio
-    ``uratio`` (NaN: vanishing denominator) are the row's tables; ``erow`` (complex,
-    > hi) is scratch. The row's gathers come first, then the arithmetic as a
-    branch-free loop below Nyquist (like :func:`_image_path`: a vanishing ``E`` or
-    ratio is counted, and the object is zeroed by the caller) and the wrapping columns.
-    """
-    nbad = 0
+def _gather_rotated_row(vals, grid, ex0, ey0, ewx, ewy, lo, hi):
+    """``E = B(Q^T q)`` by a second, PSF-only gather into lanes 6, 7 of one row of a set's
+    values, where the rotated PSF's passes cannot serve (a strongly skewed pixel): the
+    row's weight tables ``ex0``, ``ey0``, ``ewx``, ``ewy``; then
+    :func:`_noise_path_offlattice` reads it as it reads the passes' lanes."""
     for ix in range(lo, hi + 1):
-        erow[ix] = _gather_psf(grid, ey0[ix], ex0[ix], ewx, ewy, ix)
-    top = min(hi, nout // 2 - 1)
-    uy = np.uint64(iy)
-    ur = np.uint64(row)
-    for ix in range(lo, top + 1):
-        u = np.uint64(ix)
-        e = erow[u]
-        den = e.real * e.real + e.imag * e.imag
-        z = e.conjugate() * (1.0 / den) * kern[uy, u]
-        nbad += den == 0.0
-        if use_uhat:
-            ratio = uratio[u]
-            nbad += ratio != ratio
-            z *= ratio
-        c = complex(vals[uy, u, np.uint64(2)], vals[uy, u, np.uint64(3)])
-        out[ur, u] += c * z * phx[u] * phy
-    for ix in range(max(lo, top + 1), hi + 1):
-        e = erow[ix]
-        den = e.real * e.real + e.imag * e.imag
-        if den == 0.0:
-            nbad += 1
-            continue
-        z = e.conjugate() * (1.0 / den) * kern[iy, ix]
-        if use_uhat:
-            ratio = uratio[ix]
-            if ratio != ratio:
-                nbad += 1
-                continue
-            z *= ratio
-        _put_row(out, row, mrow, ix, nout, nyq_sum,
-                 complex(vals[iy, ix, 2], vals[iy, ix, 3]) * z * phx[ix] * phy)
-    return nbad
+        e = _gather_psf(grid, ey0[ix], ex0[ix], ewx, ewy, ix)
+        vals[ix, 6] = e.real
+        vals[ix, 7] = e.imag
 
 
 @nb.njit(cache=True, inline="always")
