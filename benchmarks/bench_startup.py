@@ -4,8 +4,9 @@
 
 Runs, side by side in one session: ``mcalflow run SIM --paired`` end to end as a
 subprocess (wall time, warm numba cache), the same steps in this process with a time
-mark after each (imports, cluster start in the background, headers, driver warm-up,
-layout check and plan, measuring, outputs, cluster close), and the engine alone
+mark after each (the workers' server started, imports, cluster start in the
+background, headers, driver warm-up, layout check and plan, measuring, outputs, cluster
+close), and the engine alone
 (``measure_batch`` on one core) on the same objects. The ideal is the measuring time at
 the engine rate on the cluster's workers; the target is a run step within 2x of it.
 The simulation is made with the README's ``mcalflow sim`` command when absent.
@@ -14,6 +15,7 @@ The simulation is made with the README's ``mcalflow sim`` command when absent.
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import shutil
 import subprocess
@@ -32,7 +34,10 @@ def phases(sim: str, out: str, workers: int) -> tuple[list[tuple[str, float]], i
         marks.append((name, time.perf_counter()))
 
     start = time.perf_counter()
-    from mcalflow.pipeline.cluster import StartingClient
+    from mcalflow.pipeline.cluster import StartingClient, start_worker_server
+
+    start_worker_server(warm=True)  # as `mcalflow run`: the workers' server imports meanwhile
+    mark("worker server started")
     from mcalflow.pipeline.spec import RunSpec, load_config
 
     mark("imports (cluster, spec)")
@@ -113,7 +118,7 @@ def main() -> None:
                         "--quiet", "--workers", "2"], check=True)
     work = tempfile.mkdtemp(prefix="mcalflow-startup-")
     try:
-        walls = []
+        walls, measuring = [], []
         for i in range(args.repeat + 1):  # the first warms the numba cache and the disk
             t = time.perf_counter()
             subprocess.run([exe, "run", args.sim, "--paired", "--out", f"{work}/cli",
@@ -121,6 +126,8 @@ def main() -> None:
                            check=True, capture_output=True)
             if i:
                 walls.append(time.perf_counter() - t)
+                with open(f"{work}/cli/summary.json") as f:
+                    measuring.append(json.load(f)["seconds"])  # what the run prints
         marks, n = phases(args.sim, f"{work}/inproc", args.workers)
         rate = engine_rate(args.sim)
     finally:
@@ -132,6 +139,9 @@ def main() -> None:
     print(f"{'total':34s} {sum(s for _, s in marks):7.2f}")
     print(f"\n`mcalflow run` wall, warm: {' '.join(f'{w:.2f}' for w in walls)} s "
           f"(best {min(walls):.2f})")
+    ratios = " ".join(f"{w / m:.2f}" for w, m in zip(walls, measuring, strict=True))
+    print(f"its measuring, as it prints it: {' '.join(f'{m:.2f}' for m in measuring)} s; "
+          f"wall / measuring: {ratios} (target <= 2)")
     print(f"engine alone {rate:.0f} objects/s/core; {n} objects on {args.workers} workers "
           f"ideally {ideal:.2f} s; run step / ideal = {min(walls) / ideal:.2f}")
 

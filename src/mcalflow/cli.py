@@ -7,8 +7,12 @@ Each sub-command lives beside the code it drives and registers itself here throu
 from __future__ import annotations
 
 import argparse
+import atexit
 import importlib
+import os
 import sys
+import threading
+from typing import NoReturn
 
 #: module providing ``register(subparsers)`` for each group of sub-commands
 COMMAND_MODULES = (
@@ -38,12 +42,36 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Entry point of the ``mcalflow`` console script."""
+    """Run one ``mcalflow`` command; returns its exit code."""
     parser = build_parser()
     args = parser.parse_args(argv)
     result = args.func(args)
     return int(result or 0)
 
 
+def console() -> NoReturn:
+    """Entry point of the ``mcalflow`` console script: :func:`main`, then a quick exit.
+
+    After a command everything is written and closed, but the interpreter's teardown
+    still frees every object of every module one by one (numba, pandas, xarray, Dask):
+    0.4-0.65 s after a run. So, once the other threads are done and the ``atexit``
+    handlers have run (they flush logs and stop child processes), the process leaves
+    without it.
+    """
+    try:
+        code = main()
+    except SystemExit as err:  # argparse's --help and usage errors
+        code = err.code if isinstance(err.code, int) else (0 if err.code is None else 1)
+        if err.code is not None and not isinstance(err.code, int):
+            print(err.code, file=sys.stderr)
+    for thread in threading.enumerate():
+        if thread is not threading.main_thread() and not thread.daemon:
+            thread.join()
+    atexit._run_exitfuncs()
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(code)
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    console()

@@ -11,15 +11,15 @@ from __future__ import annotations
 import argparse
 import time
 
-from mcalflow.config import MetacalConfig
-from mcalflow.measurement import measure_batch
-from mcalflow.stats.sums import ShearSums
-
 
 def run_demo(n: int = 200, shear: float = 0.02, noise: float = 0.02, seed: int = 1) -> None:
     """Print R and the recovered shear for noiseless and noisy exponential galaxies."""
-    # here, not at the top: building the `mcalflow` parser imports this module, and the
+    # here, not at the top: building the `mcalflow` parser imports this module (for every
+    # sub-command: the measurement and sums' modules are ~1.3 s of imports), and the
     # scenes import GalSim
+    from mcalflow.config import MetacalConfig
+    from mcalflow.measurement import measure_batch
+    from mcalflow.stats.sums import ShearSums
     from mcalflow.testing.stamps import exponential_batch
 
     n = 4 * max(1, n // 4)

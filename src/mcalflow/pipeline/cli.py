@@ -19,6 +19,7 @@ from mcalflow.pipeline.cluster import (
     add_cluster_arguments,
     cluster_options,
     dask_client,
+    start_worker_server,
 )
 from mcalflow.pipeline.lock import run_lock
 from mcalflow.registry import ENGINES
@@ -87,6 +88,8 @@ def _run(args: argparse.Namespace) -> int:
         if args.dry_run:
             return _dry_run(_spec(args), args)
         options = cluster_options(args)
+        if "workers" in options:  # the LocalCluster's workers import while this process does
+            start_worker_server(warm=True)
         if args.dashboard:  # Panel is there, or one error line before any work
             from mcalflow.dashboard.server import require_panel
 

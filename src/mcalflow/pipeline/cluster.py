@@ -57,6 +57,22 @@ HOUSEKEEPING = {
     "distributed.worker.memory.monitor-interval": "1s",
 }
 
+#: how a LocalCluster's nannies start their workers: forked from one server process that
+#: imported :data:`WORKER_PRELOAD` once (:func:`start_worker_server`), instead of each
+#: worker starting a fresh interpreter and importing it (~1.3 s of CPU per worker, on the
+#: cores where the driver imports and plans). A value in the user's Dask configuration
+#: is kept, as for :data:`HOUSEKEEPING`.
+WORKER_START = {"distributed.worker.multiprocessing-method": "forkserver"}
+
+#: set to "1" in the worker server's environment to load the usual kernels there too
+#: (:mod:`mcalflow.pipeline.preload`)
+WORKER_WARM_ENV = "MCALFLOW_WORKER_SERVER_WARM"
+
+#: the environment the worker server was started with, without the entries added for
+#: it (None: not started here)
+_server_environ: dict[str, str] | None = None
+_server_lock = threading.Lock()
+
 #: host of every LocalCluster listener (scheduler, workers, nannies, dashboard)
 LOOPBACK_HOST = "127.0.0.1"
 #: dashboard of the LocalCluster: loopback, a free port. Dask's usual ":0" binds every
@@ -394,9 +410,13 @@ def dask_client(
         if warning:
             print(warning, file=sys.stderr, flush=True)
         logging.getLogger("distributed").setLevel(logging.WARNING)
-        environ = {**dask.config.get("distributed.nanny.pre-spawn-environ", {}),
-                   **WORKER_MALLOC_ENV}
-        with dask.config.set({**housekeeping_config(),
+        environ = worker_environ()
+        # forked workers get the server's environment, which has these; a cluster
+        # started after the environment changed spawns its workers, so they see it
+        start = user_unset(WORKER_START)
+        if start and not start_worker_server():
+            start = {}
+        with dask.config.set({**housekeeping_config(), **start,
                               "distributed.nanny.pre-spawn-environ": environ}):
             # host= puts the scheduler, nannies and workers (and their HTTP servers) on
             # loopback; the dashboard has its own address
@@ -414,11 +434,17 @@ def dask_client(
             cluster.close()
 
 
-def housekeeping_config() -> dict[str, Any]:
-    """The entries of :data:`HOUSEKEEPING` that the user's Dask configuration leaves alone.
+def user_unset(entries: dict[str, Any]) -> dict[str, Any]:
+    """The ``entries`` (dotted Dask configuration keys) that the user's configuration
+    leaves alone.
 
     A key set in a Dask YAML file or a ``DASK_*`` variable (even to distributed's
     default), or changed with ``dask.config.set``, keeps the user's value.
+
+    Parameters
+    ----------
+    entries : dict
+        Dotted keys and the values mcalflow would set.
 
     Returns
     -------
@@ -431,9 +457,101 @@ def housekeeping_config() -> dict[str, Any]:
     defaults = dask.config.merge(*dask.config.defaults)
     files_and_env = dask.config.collect()  # the YAML files and DASK_* variables only
     missing = object()
-    return {key: value for key, value in HOUSEKEEPING.items()
+    return {key: value for key, value in entries.items()
             if dask.config.get(key, missing, config=files_and_env) is missing
             and dask.config.get(key, None) == dask.config.get(key, None, config=defaults)}
+
+
+def housekeeping_config() -> dict[str, Any]:
+    """The entries of :data:`HOUSEKEEPING` that the user's Dask configuration leaves
+    alone (:func:`user_unset`)."""
+    return user_unset(HOUSEKEEPING)
+
+
+def start_worker_server(warm: bool = False) -> bool:
+    """Start the process that LocalCluster workers fork from, importing their modules.
+
+    Multiprocessing's ``forkserver``: a fresh interpreter that imports distributed and
+    :data:`WORKER_PRELOAD` (the graph's modules and the engine's tables) once; each
+    worker is then a fork of it, ready in milliseconds. Called as a command starts, the
+    server imports on one core while the driver imports on the other. Its environment
+    is this process's at the first call plus :func:`worker_environ`, and every
+    worker forked from it inherits that environment (the working directory and
+    ``sys.path`` follow this process at each start).
+
+    Parameters
+    ----------
+    warm : bool
+        Also load the kernels a MEDS input measures with, in the server (compiled
+        there if numba's cache lacks them), so the workers start with them. Only the
+        first call starts the server.
+
+    Returns
+    -------
+    bool
+        True when the server runs with the present environment, so workers may fork
+        from it; False when the environment changed since it started (workers then
+        spawn, and see the change).
+    """
+    import multiprocessing
+    from multiprocessing import forkserver
+
+    global _server_environ
+    with _server_lock:
+        if _server_environ is None:
+            ours = worker_environ()
+            if warm:
+                ours[WORKER_WARM_ENV] = "1"
+            saved = {key: os.environ.get(key) for key in ours}
+            environ = _user_environ()
+            os.environ.update(ours)  # the server is spawned with os.environ
+            try:
+                multiprocessing.get_context("forkserver").set_forkserver_preload(
+                    ["distributed", WORKER_PRELOAD])
+                forkserver.ensure_running()
+                _server_environ = environ
+            finally:
+                for key, value in saved.items():
+                    if value is None:
+                        os.environ.pop(key, None)
+                    else:
+                        os.environ[key] = value
+        return _server_environ == _user_environ()
+
+
+def worker_environ() -> dict[str, str]:
+    """What LocalCluster workers add to this process's environment: Dask's
+    ``distributed.nanny.pre-spawn-environ`` (one thread for OpenMP, MKL and OpenBLAS,
+    as configured) with :data:`WORKER_MALLOC_ENV` and the nanny's ``PYTHONHASHSEED``,
+    as strings.
+
+    Read without importing distributed (~0.5 s, which :func:`start_worker_server`
+    would wait for): its defaults come from its YAML file, as it loads them itself.
+    """
+    import importlib.util
+
+    import dask.config
+    import yaml
+
+    key = "distributed.nanny.pre-spawn-environ"
+    defaults: dict = {}
+    spec = importlib.util.find_spec("distributed")
+    if spec is not None and spec.origin:
+        with open(os.path.join(os.path.dirname(spec.origin), "distributed.yaml")) as f:
+            defaults = dask.config.get(key, {}, config=yaml.safe_load(f))
+    environ = {**defaults, **dask.config.get(key, {}), **WORKER_MALLOC_ENV}
+    if str(environ.get("PYTHONHASHSEED", "0")) == "0":
+        # the seed Dask's nanny gives every worker it spawns (distributed PR 8400): the
+        # same hashes, so the same set and dict orders, in every worker and every run
+        environ["PYTHONHASHSEED"] = 6640
+    return {name: str(value) for name, value in environ.items()}
+
+
+def _user_environ() -> dict[str, str]:
+    """``os.environ`` without the entries the worker server adds (a spawning nanny sets
+    :func:`worker_environ`'s in this process's environment too, for good)."""
+    ours = set(worker_environ()) | {WORKER_WARM_ENV, "__DASK_PARENT_PID"}  # Dask's proctitle
+    return {key: value for key, value in os.environ.items() if key not in ours}
 
 
 def housekeeping_environ() -> dict[str, str]:

@@ -35,8 +35,13 @@ def plot_run(out: str, sums: ShearSums, report: RunReport, shear=None) -> str:
     """
     # a Figure of its own, not pyplot: the process's backend (a notebook's inline one,
     # say) is left alone, and nothing is registered with pyplot's figure manager
-    fig = Figure(figsize=(15, 4.2), layout="tight")
-    axes = fig.subplots(1, 3, width_ratios=(1, 1, 1.2))
+    fig = Figure(figsize=(15, 4.2))
+    # fixed margins, room on the left of the third panel for the cuts (wrapped at 22
+    # characters): a layout engine ("tight") measures every text with an extra draw,
+    # half of the figure's 0.9 s
+    axes = fig.subplots(1, 3, width_ratios=(1, 1, 1.2),
+                        gridspec_kw=dict(left=0.045, right=0.99, bottom=0.12, top=0.92,
+                                         wspace=0.36))
 
     edges, counts = report.histogram("s2n")
     if counts.any():

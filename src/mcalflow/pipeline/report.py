@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import os
+import threading
 
 import numpy as np
 
@@ -62,6 +63,21 @@ def _format_mc(mc) -> str:
         rows.append(f"{str(cut)[:43]:<44}{r['m']:11.2e}{r['m_err']:10.1e}{r['c1']:11.2e}"
                     f"{r['c1_err']:10.1e}{r['c2']:11.2e}{r['c2_err']:10.1e}")
     return "\n".join(rows)
+
+
+def prefetch_figure_modules() -> threading.Thread:
+    """Import the figure's modules (matplotlib, ~0.45 s) in a daemon thread, for a driver
+    that waits on the workers meanwhile; :func:`write_outputs` then finds them loaded.
+    No other module imports matplotlib, so the thread does not race the caller's own
+    imports."""
+    def load() -> None:
+        from matplotlib.backends import backend_agg  # noqa: F401 - what savefig uses
+
+        import mcalflow.pipeline.plots  # noqa: F401
+
+    thread = threading.Thread(target=load, name="mcalflow-figure-imports", daemon=True)
+    thread.start()
+    return thread
 
 
 def write_outputs(out: str, sums: ShearSums, report: RunReport, summary: dict,

@@ -19,7 +19,7 @@ from mcalflow.pipeline.graph import SumsSpec, build_graph, compute, plan_tasks
 from mcalflow.pipeline.live import compute_live
 from mcalflow.pipeline.lock import run_lock
 from mcalflow.pipeline.plan import RunPlan, plan_run
-from mcalflow.pipeline.report import summarize_sums, write_outputs
+from mcalflow.pipeline.report import prefetch_figure_modules, summarize_sums, write_outputs
 from mcalflow.pipeline.spec import RunSpec, load_run, run_inputs, run_layout
 from mcalflow.pipeline.warmup import warm_kernels
 from mcalflow.stats.cuts import check_cuts
@@ -89,6 +89,7 @@ def _run_locked(spec: RunSpec, plan: RunPlan, client, progress: bool,
     if client is not None:  # workers load what the driver compiled instead of all compiling
         first = plan.inputs[0]
         warm = warm_kernels(first.path, spec.config, source=first.source, quiet=not progress)
+    prefetch_figure_modules()  # while the workers measure
     t0 = time.perf_counter()
     # per-task totals land in DIR/progress.npz as they come (mcalflow.pipeline.live)
     totals = compute_live(plan, spec.config, sums_spec, spec.out, client, progress)

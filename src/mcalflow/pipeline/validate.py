@@ -29,7 +29,12 @@ import sys
 from typing import TYPE_CHECKING
 
 from mcalflow.pipeline.cli import USER_ERRORS
-from mcalflow.pipeline.cluster import StartingClient, add_cluster_arguments, cluster_options
+from mcalflow.pipeline.cluster import (
+    StartingClient,
+    add_cluster_arguments,
+    cluster_options,
+    start_worker_server,
+)
 from mcalflow.pipeline.lock import run_lock
 from mcalflow.registry import ENGINES
 from mcalflow.sims.cli import design_arguments, sim_config
@@ -150,6 +155,8 @@ def _validate(args: argparse.Namespace) -> int:
     hold = contextlib.ExitStack()
     try:
         options = cluster_options(args)
+        if "workers" in options:  # the LocalCluster's workers import while this process does
+            start_worker_server(warm=True)
         # dask is imported here, before the cluster's thread imports distributed: two
         # threads importing dask's package at once can see it half initialised (ImportError
         # "partially initialized module 'dask.highlevelgraph'", seen with `mcalflow run`)

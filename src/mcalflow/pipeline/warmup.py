@@ -39,6 +39,7 @@ from mcalflow.io.protocol import has_rows
 from mcalflow.measurement import measure_batch
 from mcalflow.metacal.engine_fourier import load_tables
 from mcalflow.metacal.tables import cache_dir
+from mcalflow.stamps import StampBatch
 
 #: seconds of compiling before the warm-up says what it is doing (a short compile needs
 #: no message; a warm cache compiles nothing and says nothing, however loaded the machine)
@@ -118,6 +119,41 @@ def warm_kernels(path: str, config: MetacalConfig, start: int = 0, quiet: bool =
         print(f"mcalflow run: kernels compiled in {elapsed:.0f} s", file=sys.stderr, flush=True)
     _mark(config, batch)
     return elapsed
+
+
+def typical_batch() -> StampBatch:
+    """Two noisy round Gaussians with the arrays a MEDS reader gives (weights, a bit
+    mask, noise cutouts; 48x48 stamps, a 25x25 PSF), without GalSim."""
+    rng = np.random.default_rng(0)
+    y, x = np.mgrid[:48, :48] - 23.5
+    image = np.exp(-(x * x + y * y) / 8.0) + rng.normal(0.0, 0.01, (2, 48, 48))
+    py, px = np.mgrid[:25, :25] - 12.0
+    psf = np.exp(-(px * px + py * py) / 4.5)
+    return StampBatch.from_arrays(image, np.full(image.shape, 1e4), psf / psf.sum(),
+                                  bmask=np.zeros(image.shape, np.int32),
+                                  noise=rng.normal(0.0, 0.01, image.shape))
+
+
+def warm_typical_kernels(config: MetacalConfig | None = None) -> bool:
+    """Load (or compile) the kernels of :func:`typical_batch` with ``config`` in this
+    process, for the server LocalCluster workers fork from: best effort, since a worker
+    without them loads what it needs in its first task.
+
+    Parameters
+    ----------
+    config : MetacalConfig, optional
+        Default: the default configuration.
+
+    Returns
+    -------
+    bool
+        Whether the measurement ran.
+    """
+    try:
+        measure_batch(typical_batch(), config or MetacalConfig())
+    except Exception:  # noqa: BLE001 - the workers then warm themselves, as before
+        return False
+    return True
 
 
 def warm_key(config: MetacalConfig, batch) -> str:
