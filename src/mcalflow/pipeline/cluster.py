@@ -64,9 +64,9 @@ HOUSEKEEPING = {
 #: is kept, as for :data:`HOUSEKEEPING`.
 WORKER_START = {"distributed.worker.multiprocessing-method": "forkserver"}
 
-#: set to "1" in the worker server's environment to load the usual kernels there too
-#: (:mod:`mcalflow.pipeline.preload`)
-WORKER_WARM_ENV = "MCALFLOW_WORKER_SERVER_WARM"
+#: in the worker server's environment only ("warm": load the usual kernels there too;
+#: "cold"), so that :mod:`mcalflow.pipeline.preload` knows where it runs
+WORKER_SERVER_ENV = "MCALFLOW_WORKER_SERVER"
 
 #: the environment the worker server was started with, without the entries added for
 #: it (None: not started here)
@@ -499,9 +499,7 @@ def start_worker_server(warm: bool = False) -> bool:
     global _server_environ
     with _server_lock:
         if _server_environ is None:
-            ours = worker_environ()
-            if warm:
-                ours[WORKER_WARM_ENV] = "1"
+            ours = {**worker_environ(), WORKER_SERVER_ENV: "warm" if warm else "cold"}
             saved = {key: os.environ.get(key) for key in ours}
             environ = _user_environ()
             os.environ.update(ours)  # the server is spawned with os.environ
@@ -550,7 +548,7 @@ def worker_environ() -> dict[str, str]:
 def _user_environ() -> dict[str, str]:
     """``os.environ`` without the entries the worker server adds (a spawning nanny sets
     :func:`worker_environ`'s in this process's environment too, for good)."""
-    ours = set(worker_environ()) | {WORKER_WARM_ENV, "__DASK_PARENT_PID"}  # Dask's proctitle
+    ours = set(worker_environ()) | {WORKER_SERVER_ENV, "__DASK_PARENT_PID"}  # Dask's proctitle
     return {key: value for key, value in os.environ.items() if key not in ours}
 
 
