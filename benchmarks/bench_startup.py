@@ -34,9 +34,11 @@ def phases(sim: str, out: str, workers: int) -> tuple[list[tuple[str, float]], i
         marks.append((name, time.perf_counter()))
 
     start = time.perf_counter()
-    from mcalflow.pipeline.cluster import StartingClient, start_worker_server
+    from mcalflow.pipeline.cluster import StartingClient, start_worker_server, workers_fork
 
-    start_worker_server(warm=True)  # as `mcalflow run`: the workers' server imports meanwhile
+    # as `mcalflow run`: the workers' server imports and loads the run's kernels meanwhile
+    server_warms = start_worker_server(warm={"inputs": [sim], "paired": True, "config": None,
+                                             "overrides": {}, "quiet": True})
     mark("worker server started")
     from mcalflow.pipeline.spec import RunSpec, load_config
 
@@ -50,14 +52,17 @@ def phases(sim: str, out: str, workers: int) -> tuple[list[tuple[str, float]], i
         from mcalflow.pipeline.plan import open_inputs, plan_run
         from mcalflow.pipeline.report import format_summary
         from mcalflow.pipeline.run import run_survey
-        from mcalflow.pipeline.warmup import warm_kernels
 
         mark("imports (pipeline)")
         opened = open_inputs(spec)
         mark("headers")
-        path, source = next(iter(opened.sources.items()))
-        warm_kernels(path, config, source=source, quiet=True)
-        mark("driver warm-up")
+        server_warmed = server_warms and workers_fork()
+        if not server_warmed:
+            from mcalflow.pipeline.warmup import warm_kernels
+
+            path, source = next(iter(opened.sources.items()))
+            warm_kernels(path, config, source=source, quiet=True)
+        mark("driver warm-up (or the server.s)")
         client = starting.result()
         mark("wait for cluster")
         plan = plan_run(spec, client=client, opened=opened)
@@ -75,7 +80,8 @@ def phases(sim: str, out: str, workers: int) -> tuple[list[tuple[str, float]], i
         run_module.write_outputs = timed_write
         try:
             result = run_survey(spec, client=client, progress=False, plan=plan,
-                                after_measuring=starting.close_in_background)
+                                after_measuring=starting.close_in_background,
+                                warm=not server_warmed)
         finally:
             run_module.write_outputs = write
         format_summary(result.sums, plan.shear)

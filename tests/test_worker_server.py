@@ -115,3 +115,33 @@ def test_parser_imports_no_heavy_module():
     proc = _python(["-c", code], env={**os.environ, "PYTHONWARNINGS": "ignore"})
     assert proc.returncode == 0, proc.stderr
     assert proc.stdout.strip() == "[]"
+
+
+# `mcalflow run` as a script: the driver's modules at the end, and what the run says
+RUN = textwrap.dedent("""
+    import json, sys
+    from mcalflow.cli import main
+
+    if __name__ == "__main__":
+        code = main(["run", sys.argv[1], "--out", sys.argv[2], "--workers", "1",
+                     "--no-progress", "--batch-size", "4"])
+        print("RUN", json.dumps({"code": code, "numba": "numba" in sys.modules}))
+""")
+
+
+def test_run_leaves_the_kernels_to_the_worker_server(tmp_path, noisy_meds):
+    """With a LocalCluster, `mcalflow run` has the worker server load the kernels of its
+    first input, so the driver imports neither numba nor the kernels (0.25 s)."""
+    import pyarrow.parquet as pq
+
+    script = tmp_path / "run.py"
+    script.write_text(RUN)
+    out = tmp_path / "out"
+    proc = _python([str(script), noisy_meds(6), str(out)], cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    seen = json.loads(proc.stdout.split("RUN", 1)[1])
+    assert seen == {"code": 0, "numba": False}
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["objects"] == 6 and summary["warmup_seconds"] == 0.0
+    rows = sum(pq.read_metadata(p).num_rows for p in (out / "catalog").glob("*.parquet"))
+    assert rows == 6

@@ -16,14 +16,9 @@ from mcalflow.config import TYPE_SHEARS, TYPES, MetacalConfig
 from mcalflow.measure.dispatch import run_estimator
 from mcalflow.measure.result import as_dict, new_result
 from mcalflow.metacal import MetacalImages, get_metacal
+from mcalflow.numerics import NUMERICS_VERSION  # noqa: F401 - its documented home
 from mcalflow.schema import catalog_schema, column_name
 from mcalflow.stamps import StampBatch
-
-#: Version of the numbers :func:`measure_batch` gives for a given input and configuration.
-#: Bump it with any change that moves them, however little (engine, estimators, flags,
-#: defaults): it is part of every catalog part's identity and of ``run.json``, so a run is
-#: never resumed, or summarized, with parts measured by two versions.
-NUMERICS_VERSION = 5
 
 
 def measure_batch(batch: StampBatch, config: MetacalConfig | None = None) -> pa.Table:

@@ -20,6 +20,7 @@ from mcalflow.pipeline.cluster import (
     cluster_options,
     dask_client,
     start_worker_server,
+    workers_fork,
 )
 from mcalflow.pipeline.lock import run_lock
 from mcalflow.registry import ENGINES
@@ -73,13 +74,16 @@ def _spec(args: argparse.Namespace):
     """The RunSpec of ``mcalflow run``'s arguments (and ``--config``)."""
     from mcalflow.pipeline.spec import RunSpec, load_config
 
-    config, run = load_config(args.config, {
-        "cuts": args.cuts, "batch_size": args.batch_size, "npatch": args.npatch,
-        "engine": args.engine, "seed": args.seed,
-    })
+    config, run = load_config(args.config, _overrides(args))
     return RunSpec(inputs=args.inputs, out=args.out, config=config, cuts=tuple(run["cuts"]),
                    npatch=run["npatch"], batch_size=run["batch_size"], paired=args.paired,
                    shear=tuple(args.shear) if args.shear else None, overwrite=args.overwrite)
+
+
+def _overrides(args: argparse.Namespace) -> dict:
+    """``mcalflow run``'s options over its ``--config`` file (:func:`load_config`)."""
+    return {"cuts": args.cuts, "batch_size": args.batch_size, "npatch": args.npatch,
+            "engine": args.engine, "seed": args.seed}
 
 
 def _run(args: argparse.Namespace) -> int:
@@ -88,8 +92,11 @@ def _run(args: argparse.Namespace) -> int:
         if args.dry_run:
             return _dry_run(_spec(args), args)
         options = cluster_options(args)
-        if "workers" in options:  # the LocalCluster's workers import while this process does
-            start_worker_server(warm=True)
+        # the LocalCluster's workers import, and load the run's kernels, while this
+        # process imports
+        warm = {"inputs": list(args.inputs), "paired": args.paired, "config": args.config,
+                "overrides": _overrides(args), "quiet": args.no_progress}
+        server_warms = "workers" in options and start_worker_server(warm=warm)
         if args.dashboard:  # Panel is there, or one error line before any work
             from mcalflow.dashboard.server import require_panel
 
@@ -99,7 +106,6 @@ def _run(args: argparse.Namespace) -> int:
         from mcalflow.pipeline.plan import open_inputs, plan_run
         from mcalflow.pipeline.report import format_summary
         from mcalflow.pipeline.run import run_survey
-        from mcalflow.pipeline.warmup import warm_kernels
 
         if args.dashboard:  # Panel and Bokeh (~3 s), here for the same reason
             import mcalflow.dashboard.app  # noqa: F401
@@ -111,8 +117,14 @@ def _run(args: argparse.Namespace) -> int:
         spec = _spec(args)
         hold.enter_context(run_lock(spec.out))
         opened = open_inputs(spec)  # missing, unreadable inputs; a run directory in use
-        path, source = next(iter(opened.sources.items()))
-        warm_kernels(path, spec.config, source=source, quiet=args.no_progress)
+        # the kernels: the worker server loaded them for its workers, or they are checked
+        # (compiled, the first time) here once, so that the workers do not each compile
+        server_warmed = server_warms and workers_fork()
+        if not server_warmed:
+            from mcalflow.pipeline.warmup import warm_kernels  # numba, the kernels: 0.25 s
+
+            path, source = next(iter(opened.sources.items()))
+            warm_kernels(path, spec.config, source=source, quiet=args.no_progress)
     except USER_ERRORS as err:
         hold.close()
         print(f"mcalflow run: error: {err}", file=sys.stderr)
@@ -137,7 +149,7 @@ def _run(args: argparse.Namespace) -> int:
         # the workers shut down while the figure is drawn
         result = run_survey(spec, client=client, progress=not args.no_progress, plan=plan,
                             after_measuring=None if args.dashboard
-                            else starting.close_in_background)
+                            else starting.close_in_background, warm=not server_warmed)
     summary = result.summary
     print(format_summary(result.sums, plan.shear))
     rate = summary.get("objects_per_second") or 0.0

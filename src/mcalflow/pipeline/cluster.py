@@ -16,6 +16,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import ipaddress
+import json
 import logging
 import os
 import re
@@ -64,13 +65,15 @@ HOUSEKEEPING = {
 #: is kept, as for :data:`HOUSEKEEPING`.
 WORKER_START = {"distributed.worker.multiprocessing-method": "forkserver"}
 
-#: in the worker server's environment only ("warm": load the usual kernels there too;
-#: "cold"), so that :mod:`mcalflow.pipeline.preload` knows where it runs
+#: in the worker server's environment only, so that :mod:`mcalflow.pipeline.preload`
+#: knows where it runs: "cold", "warm" (load the kernels of a MEDS input there too) or the
+#: JSON of a run to load the kernels of (:func:`start_worker_server`)
 WORKER_SERVER_ENV = "MCALFLOW_WORKER_SERVER"
 
-#: the environment the worker server was started with, without the entries added for
-#: it (None: not started here)
+#: this process's environment when it started the worker server (None: not started),
+#: and what it was asked to warm (:func:`_server_role`)
 _server_environ: dict[str, str] | None = None
+_server_warm: str | None = None
 _server_lock = threading.Lock()
 
 #: host of every LocalCluster listener (scheduler, workers, nannies, dashboard)
@@ -413,9 +416,7 @@ def dask_client(
         environ = worker_environ()
         # forked workers get the server's environment, which has these; a cluster
         # started after the environment changed spawns its workers, so they see it
-        start = user_unset(WORKER_START)
-        if start and not start_worker_server():
-            start = {}
+        start = WORKER_START if workers_fork() else {}
         with dask.config.set({**housekeeping_config(), **start,
                               "distributed.nanny.pre-spawn-environ": environ}):
             # host= puts the scheduler, nannies and workers (and their HTTP servers) on
@@ -468,11 +469,11 @@ def housekeeping_config() -> dict[str, Any]:
     return user_unset(HOUSEKEEPING)
 
 
-def start_worker_server(warm: bool = False) -> bool:
+def start_worker_server(warm: bool | dict = False) -> bool:
     """Start the process that LocalCluster workers fork from, importing their modules.
 
-    Multiprocessing's ``forkserver``: a fresh interpreter that imports distributed and
-    :data:`WORKER_PRELOAD` (the graph's modules and the engine's tables) once; each
+    Multiprocessing's ``forkserver``: a fresh interpreter that imports
+    :data:`WORKER_PRELOAD` (distributed, the graph's modules, the engine's tables) once; each
     worker is then a fork of it, ready in milliseconds. Called as a command starts, the
     server imports on one core while the driver imports on the other. Its environment
     is this process's at the first call plus :func:`worker_environ`, and every
@@ -481,50 +482,82 @@ def start_worker_server(warm: bool = False) -> bool:
 
     Parameters
     ----------
-    warm : bool
-        Also load the kernels a MEDS input measures with, in the server (compiled
-        there if numba's cache lacks them), so the workers start with them. Only the
+    warm : bool or dict
+        Also load kernels in the server (compiled there if numba's cache lacks them),
+        so the workers start with them: True, those a MEDS input measures with
+        (:func:`~mcalflow.pipeline.warmup.warm_typical_kernels`); a dict, those of a run
+        (``inputs``, ``paired``, ``config`` file and ``overrides`` as ``mcalflow run``
+        got them: :func:`~mcalflow.pipeline.warmup.warm_server_kernels`). Only the
         first call starts the server.
 
     Returns
     -------
     bool
         True when the server runs with the present environment, so workers may fork
-        from it; False when the environment changed since it started (workers then
-        spawn, and see the change).
+        from it, and (with ``warm``) was started with this ``warm``; False when the
+        environment changed since it started (workers then spawn, and see the change).
     """
     import multiprocessing
     from multiprocessing import forkserver
 
-    global _server_environ
+    global _server_environ, _server_warm
     with _server_lock:
         if _server_environ is None:
-            ours = {**worker_environ(), WORKER_SERVER_ENV: "warm" if warm else "cold"}
+            # what must be there as the interpreter starts; the thread counts are set by
+            # the server itself, before numpy loads (reading Dask's configuration here
+            # means importing dask, 0.2 s that the server's start would wait for)
+            ours = {**{key: os.environ.get(key, str(value))
+                       for key, value in WORKER_MALLOC_ENV.items()},
+                    "PYTHONHASHSEED": HASH_SEED, WORKER_SERVER_ENV: _server_role(warm)}
             saved = {key: os.environ.get(key) for key in ours}
-            environ = _user_environ()
+            environ = dict(os.environ)
             os.environ.update(ours)  # the server is spawned with os.environ
             try:
                 multiprocessing.get_context("forkserver").set_forkserver_preload(
-                    ["distributed", WORKER_PRELOAD])
+                    [WORKER_PRELOAD])
                 forkserver.ensure_running()
-                _server_environ = environ
+                _server_environ, _server_warm = environ, ours[WORKER_SERVER_ENV]
             finally:
                 for key, value in saved.items():
                     if value is None:
                         os.environ.pop(key, None)
                     else:
                         os.environ[key] = value
-        return _server_environ == _user_environ()
+        if warm and _server_role(warm) != _server_warm:
+            return False
+        if _server_environ == dict(os.environ):  # the usual case: no need to read Dask's config
+            return True
+        return _user_environ(_server_environ) == _user_environ(os.environ)
+
+
+def _server_role(warm: bool | dict) -> str:
+    if isinstance(warm, dict):
+        return json.dumps(warm)
+    return "warm" if warm else "cold"
+
+
+def workers_fork() -> bool:
+    """Whether a LocalCluster started now forks its workers from the worker server
+    (starting it, without warming, if it is not running): unless the user's Dask
+    configuration sets ``distributed.worker.multiprocessing-method``, or this process's
+    environment changed since the server started (:func:`start_worker_server`)."""
+    return bool(user_unset(WORKER_START)) and start_worker_server()
+
+
+#: the hash seed Dask's nanny gives every worker it spawns unless its configuration
+#: says otherwise (distributed PR 8400): the same string hashes, so the same set and
+#: dict orders, in every worker and every run. Forked workers have it from the server.
+HASH_SEED = "6640"
 
 
 def worker_environ() -> dict[str, str]:
-    """What LocalCluster workers add to this process's environment: Dask's
-    ``distributed.nanny.pre-spawn-environ`` (one thread for OpenMP, MKL and OpenBLAS,
-    as configured) with :data:`WORKER_MALLOC_ENV` and the nanny's ``PYTHONHASHSEED``,
-    as strings.
+    """What Dask's nanny gives the LocalCluster's workers on top of this process's
+    environment: ``distributed.nanny.pre-spawn-environ`` (one thread for OpenMP, MKL
+    and OpenBLAS, unless this process's environment says otherwise) with
+    :data:`WORKER_MALLOC_ENV`, and ``PYTHONHASHSEED``, as strings.
 
-    Read without importing distributed (~0.5 s, which :func:`start_worker_server`
-    would wait for): its defaults come from its YAML file, as it loads them itself.
+    Read without importing distributed (~0.5 s): its defaults come from its YAML file,
+    as it loads them itself.
     """
     import importlib.util
 
@@ -537,19 +570,21 @@ def worker_environ() -> dict[str, str]:
     if spec is not None and spec.origin:
         with open(os.path.join(os.path.dirname(spec.origin), "distributed.yaml")) as f:
             defaults = dask.config.get(key, {}, config=yaml.safe_load(f))
-    environ = {**defaults, **dask.config.get(key, {}), **WORKER_MALLOC_ENV}
-    if str(environ.get("PYTHONHASHSEED", "0")) == "0":
-        # the seed Dask's nanny gives every worker it spawns (distributed PR 8400): the
-        # same hashes, so the same set and dict orders, in every worker and every run
-        environ["PYTHONHASHSEED"] = 6640
-    return {name: str(value) for name, value in environ.items()}
+    config = {**defaults, **dask.config.get(key, {}), **WORKER_MALLOC_ENV}
+    # as the nanny: a variable of this process wins over the configuration, None unsets
+    environ = {name: os.environ.get(name, str(value)) for name, value in config.items()
+               if value is not None}
+    if environ.get("PYTHONHASHSEED", "0") == "0":
+        environ["PYTHONHASHSEED"] = HASH_SEED
+    return environ
 
 
-def _user_environ() -> dict[str, str]:
-    """``os.environ`` without the entries the worker server adds (a spawning nanny sets
-    :func:`worker_environ`'s in this process's environment too, for good)."""
+def _user_environ(environ) -> dict[str, str]:
+    """``environ`` without what the worker server and Dask's nanny add to it (a
+    spawning nanny sets :func:`worker_environ`'s entries in this process's environment,
+    for good)."""
     ours = set(worker_environ()) | {WORKER_SERVER_ENV, "__DASK_PARENT_PID"}  # Dask's proctitle
-    return {key: value for key, value in os.environ.items() if key not in ours}
+    return {key: value for key, value in environ.items() if key not in ours}
 
 
 def housekeeping_environ() -> dict[str, str]:

@@ -38,7 +38,7 @@ from mcalflow.io.catalog import conform, part_info, part_name, read_catalog, wri
 from mcalflow.io.fingerprint import fingerprint, token
 from mcalflow.io.inputs import open_input
 from mcalflow.io.protocol import StampSource, has_rows
-from mcalflow.measurement import NUMERICS_VERSION, measure_batch
+from mcalflow.numerics import NUMERICS_VERSION
 from mcalflow.stats.patches import assign_patches, patches_from_groups
 from mcalflow.stats.report import REPORT_COLUMNS, RunReport
 from mcalflow.stats.sums import ShearSums, required_columns
@@ -395,6 +395,10 @@ def run_part(part: Part, config: MetacalConfig, spec: SumsSpec) -> Totals:
     if has_rows(source):  # a source of measured rows (the toy model): nothing to measure
         table = source.read_table(part.start, part.stop)
     else:
+        # here: the driver imports this module without the kernels (the workers have
+        # them from mcalflow.pipeline.preload)
+        from mcalflow.measurement import measure_batch
+
         table = measure_batch(source.read_batch(part.start, part.stop), config)
     table = conform(spec.fill_patches(table))
     write_part(table, part.path, provenance=part.provenance())

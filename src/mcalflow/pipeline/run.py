@@ -21,7 +21,6 @@ from mcalflow.pipeline.lock import run_lock
 from mcalflow.pipeline.plan import RunPlan, plan_run
 from mcalflow.pipeline.report import prefetch_figure_modules, summarize_sums, write_outputs
 from mcalflow.pipeline.spec import RunSpec, load_run, run_inputs, run_layout
-from mcalflow.pipeline.warmup import warm_kernels
 from mcalflow.stats.cuts import check_cuts
 from mcalflow.stats.report import RunReport
 from mcalflow.stats.sums import ShearSums
@@ -48,7 +47,8 @@ class RunResult:
 
 def run_survey(spec: RunSpec, client=None, progress: bool = True,
                plan: RunPlan | None = None,
-               after_measuring: Callable[[], None] | None = None) -> RunResult:
+               after_measuring: Callable[[], None] | None = None,
+               warm: bool = True) -> RunResult:
     """Measure a survey and write catalog, sums and summary.
 
     Holds the run directory's lock (:func:`mcalflow.pipeline.lock.run_lock`) throughout.
@@ -67,17 +67,24 @@ def run_survey(spec: RunSpec, client=None, progress: bool = True,
         Called once the totals are in, before the outputs are written: e.g. to start
         closing the cluster (:meth:`~mcalflow.pipeline.cluster.StartingClient.close_in_background`),
         which the outputs do not need.
+    warm : bool
+        With a ``client``, compile (or check) the kernels in this process first
+        (:func:`~mcalflow.pipeline.warmup.warm_kernels`), so the workers load them
+        instead of each compiling; False when the workers have them already (forked
+        from a server that warmed them, :func:`~mcalflow.pipeline.cluster.start_worker_server`).
 
     Returns
     -------
     RunResult
     """
     with run_lock(spec.out):
-        return _run_locked(spec, plan or plan_run(spec), client, progress, after_measuring)
+        return _run_locked(spec, plan or plan_run(spec), client, progress, after_measuring,
+                           warm)
 
 
 def _run_locked(spec: RunSpec, plan: RunPlan, client, progress: bool,
-                after_measuring: Callable[[], None] | None = None) -> RunResult:
+                after_measuring: Callable[[], None] | None = None,
+                warm: bool = True) -> RunResult:
     sums_spec = SumsSpec(cuts=tuple(spec.cuts), npatch=spec.npatch, step=spec.config.step,
                          centers=plan.centers)
     n_obj = plan.n_objects
@@ -85,10 +92,13 @@ def _run_locked(spec: RunSpec, plan: RunPlan, client, progress: bool,
           f"{len(plan.tasks)} tasks (finished parts are skipped); jackknife: {plan.patches}",
           flush=True)
 
-    warm = 0.0
-    if client is not None:  # workers load what the driver compiled instead of all compiling
+    warmup = 0.0
+    if client is not None and warm:  # workers load what was compiled here, not each compiling
+        from mcalflow.pipeline.warmup import warm_kernels  # numba and the kernels, ~0.25 s
+
         first = plan.inputs[0]
-        warm = warm_kernels(first.path, spec.config, source=first.source, quiet=not progress)
+        warmup = warm_kernels(first.path, spec.config, source=first.source,
+                              quiet=not progress)
     prefetch_figure_modules()  # while the workers measure
     t0 = time.perf_counter()
     # per-task totals land in DIR/progress.npz as they come (mcalflow.pipeline.live)
@@ -101,7 +111,7 @@ def _run_locked(spec: RunSpec, plan: RunPlan, client, progress: bool,
     summary.update(
         objects=n_obj, parts=counts["parts"], resumed_parts=counts["resumed_parts"],
         seconds=elapsed, objects_per_second=(n_obj / elapsed) if elapsed > 0 else None,
-        warmup_seconds=warm, patches=plan.patches,
+        warmup_seconds=warmup, patches=plan.patches,
     )
     write_outputs(spec.out, totals.sums, totals.report, summary, plan.shear)
     return RunResult(totals.sums, totals.report, summary)

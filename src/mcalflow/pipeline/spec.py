@@ -18,7 +18,7 @@ from mcalflow.config import MetacalConfig
 from mcalflow.errors import InputError, InputNotFoundError, RunError
 from mcalflow.io.catalog import write_bytes_atomic
 from mcalflow.io.fingerprint import describe_change
-from mcalflow.measurement import NUMERICS_VERSION
+from mcalflow.numerics import NUMERICS_VERSION
 from mcalflow.pipeline.graph import InputPlan, Layout, config_key
 from mcalflow.stats.cuts import check_cuts
 from mcalflow.stats.sums import DEFAULT_CUTS

@@ -156,6 +156,34 @@ def warm_typical_kernels(config: MetacalConfig | None = None) -> bool:
     return True
 
 
+def warm_server_kernels(run: dict | None = None) -> None:
+    """In the worker server (:mod:`mcalflow.pipeline.preload`): :func:`warm_kernels` on
+    the first input of ``run``, as the driver would (the same notice when compiling,
+    the same marker), or :func:`warm_typical_kernels` without a run or when its input
+    cannot be read (the driver then says what is wrong with it).
+
+    Parameters
+    ----------
+    run : dict, optional
+        ``inputs`` (list of str), ``paired`` (bool), ``config`` (a run.yaml or None),
+        ``overrides`` (:func:`~mcalflow.pipeline.spec.load_config`'s) as
+        ``mcalflow run`` got them, and ``quiet`` (no notice when compiling).
+    """
+    if run is not None:
+        try:
+            from mcalflow.pipeline.plan import resolve_inputs
+            from mcalflow.pipeline.spec import RunSpec, load_config
+
+            config, _ = load_config(run.get("config"), run.get("overrides") or {})
+            spec = RunSpec(inputs=list(run["inputs"]), out=os.getcwd(), config=config,
+                           paired=bool(run.get("paired")))
+            warm_kernels(resolve_inputs(spec)[0][0], config, quiet=bool(run.get("quiet")))
+            return
+        except Exception:  # noqa: BLE001 - the driver reports a bad run; warm as usual
+            pass
+    warm_typical_kernels()
+
+
 def warm_key(config: MetacalConfig, batch) -> str:
     """Hash of what a warm-up of ``batch`` with ``config`` covers (module docstring)."""
     arrays = {name: None if a is None else [a.dtype.str, a.ndim, bool(a.flags.c_contiguous)]
