@@ -47,6 +47,7 @@ def phases(sim: str, out: str, workers: int) -> tuple[list[tuple[str, float]], i
     spec = RunSpec(inputs=[sim], out=out, config=config, cuts=tuple(run["cuts"]),
                    npatch=run["npatch"], batch_size=run["batch_size"], paired=True,
                    overwrite=True)
+    server_warmed = server_warms and workers_fork()  # before the cluster's thread, as the CLI
     with StartingClient(workers=workers, quiet=True) as starting:
         mark("cluster start begun")
         from mcalflow.pipeline.plan import open_inputs, plan_run
@@ -56,7 +57,6 @@ def phases(sim: str, out: str, workers: int) -> tuple[list[tuple[str, float]], i
         mark("imports (pipeline)")
         opened = open_inputs(spec)
         mark("headers")
-        server_warmed = server_warms and workers_fork()
         if not server_warmed:
             from mcalflow.pipeline.warmup import warm_kernels
 

@@ -110,16 +110,18 @@ def _run(args: argparse.Namespace) -> int:
         if args.dashboard:  # Panel and Bokeh (~3 s), here for the same reason
             import mcalflow.dashboard.app  # noqa: F401
 
-        # the workers spawn and import while this process checks the options, reads the
-        # inputs' headers and loads its kernels; a run refused meanwhile prints only its
-        # error (the cluster is closed unannounced)
+        # the cluster starts while this process checks the options and reads the inputs'
+        # headers; a run refused meanwhile prints only its error (the cluster is closed
+        # unannounced)
+        # decided before the cluster's thread starts: it sets Dask's (global) start method
+        # while it starts the cluster, which workers_fork would read as the user's
+        server_warmed = server_warms and workers_fork()
         starting = hold.enter_context(StartingClient(**options))
         spec = _spec(args)
         hold.enter_context(run_lock(spec.out))
         opened = open_inputs(spec)  # missing, unreadable inputs; a run directory in use
         # the kernels: the worker server loaded them for its workers, or they are checked
         # (compiled, the first time) here once, so that the workers do not each compile
-        server_warmed = server_warms and workers_fork()
         if not server_warmed:
             from mcalflow.pipeline.warmup import warm_kernels  # numba, the kernels: 0.25 s
 

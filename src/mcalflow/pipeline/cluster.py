@@ -540,7 +540,10 @@ def workers_fork() -> bool:
     """Whether a LocalCluster started now forks its workers from the worker server
     (starting it, without warming, if it is not running): unless the user's Dask
     configuration sets ``distributed.worker.multiprocessing-method``, or this process's
-    environment changed since the server started (:func:`start_worker_server`)."""
+    environment changed since the server started (:func:`start_worker_server`).
+
+    Not while another thread starts a LocalCluster: that sets Dask's (global) start
+    method meanwhile, which this would read as the user's."""
     return bool(user_unset(WORKER_START)) and start_worker_server()
 
 

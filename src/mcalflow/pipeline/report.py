@@ -66,14 +66,24 @@ def _format_mc(mc) -> str:
 
 
 def prefetch_figure_modules() -> threading.Thread:
-    """Import the figure's modules (matplotlib, ~0.45 s) in a daemon thread, for a driver
-    that waits on the workers meanwhile; :func:`write_outputs` then finds them loaded.
-    No other module imports matplotlib, so the thread does not race the caller's own
-    imports."""
+    """Import the figure's modules (matplotlib, ~0.45 s) and draw a first, tiny figure
+    (fonts, text layout: 0.1 s more on a first draw) in a daemon thread, for a driver
+    that waits on the workers meanwhile; join it before :func:`write_outputs`. No other
+    module imports matplotlib, so the thread does not race the caller's own imports.
+
+    Returns
+    -------
+    threading.Thread
+    """
     def load() -> None:
-        from matplotlib.backends import backend_agg  # noqa: F401 - what savefig uses
+        from matplotlib.backends.backend_agg import FigureCanvasAgg
+        from matplotlib.figure import Figure
 
         import mcalflow.pipeline.plots  # noqa: F401
+
+        fig = Figure(figsize=(1, 1))
+        fig.subplots().set(title="t", xlabel="x")
+        FigureCanvasAgg(fig).draw()
 
     thread = threading.Thread(target=load, name="mcalflow-figure-imports", daemon=True)
     thread.start()

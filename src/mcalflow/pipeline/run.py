@@ -99,7 +99,7 @@ def _run_locked(spec: RunSpec, plan: RunPlan, client, progress: bool,
         first = plan.inputs[0]
         warmup = warm_kernels(first.path, spec.config, source=first.source,
                               quiet=not progress)
-    prefetch_figure_modules()  # while the workers measure
+    figure_modules = prefetch_figure_modules()  # while the workers measure
     t0 = time.perf_counter()
     # per-task totals land in DIR/progress.npz as they come (mcalflow.pipeline.live)
     totals = compute_live(plan, spec.config, sums_spec, spec.out, client, progress)
@@ -113,6 +113,7 @@ def _run_locked(spec: RunSpec, plan: RunPlan, client, progress: bool,
         seconds=elapsed, objects_per_second=(n_obj / elapsed) if elapsed > 0 else None,
         warmup_seconds=warmup, patches=plan.patches,
     )
+    figure_modules.join()  # matplotlib is not for two threads at once
     write_outputs(spec.out, totals.sums, totals.report, summary, plan.shear)
     return RunResult(totals.sums, totals.report, summary)
 

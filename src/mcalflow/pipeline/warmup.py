@@ -177,7 +177,10 @@ def warm_server_kernels(run: dict | None = None) -> None:
             config, _ = load_config(run.get("config"), run.get("overrides") or {})
             spec = RunSpec(inputs=list(run["inputs"]), out=os.getcwd(), config=config,
                            paired=bool(run.get("paired")))
-            warm_kernels(resolve_inputs(spec)[0][0], config, quiet=bool(run.get("quiet")))
+            # measured even when the marker says the cache is warm: the point is to
+            # have the kernels in this process's memory, for its forks
+            warm_kernels(resolve_inputs(spec)[0][0], config, quiet=bool(run.get("quiet")),
+                         trust_marker=False)
             return
         except Exception:  # noqa: BLE001 - the driver reports a bad run; warm as usual
             pass
