@@ -495,12 +495,15 @@ def start_worker_server(warm: bool | dict = False) -> bool:
     bool
         True when the server runs with the present environment, so workers may fork
         from it, and (with ``warm``) was started with this ``warm``; False when the
-        environment changed since it started (workers then spawn, and see the change).
+        environment changed since it started (workers then spawn, and see the change),
+        or where there is no forkserver (Windows).
     """
     import multiprocessing
     from multiprocessing import forkserver
 
     global _server_environ, _server_warm
+    if "forkserver" not in multiprocessing.get_all_start_methods():  # Windows: spawn
+        return False
     with _server_lock:
         if _server_environ is None:
             # what must be there as the interpreter starts; the thread counts are set by
