@@ -196,6 +196,13 @@ def _duration(seconds: float) -> str:
 
 
 def _summarize(args: argparse.Namespace) -> int:
+    try:
+        options = cluster_options(args)
+    except USER_ERRORS as err:
+        print(f"mcalflow summarize: error: {err}", file=sys.stderr)
+        return 2
+    if "workers" in options:  # the LocalCluster's workers import while this process does
+        start_worker_server()
     from mcalflow.pipeline.report import format_summary
     from mcalflow.pipeline.run import complete_prefix, part_files, summarize_catalog
     from mcalflow.pipeline.saved_cuts import CUTS_JSON, load_saved_cuts
@@ -210,7 +217,6 @@ def _summarize(args: argparse.Namespace) -> int:
                                      f"{args.out}/{CUTS_JSON})")
         check_cuts(args.cuts)
         n_rows = sum(load_run(args.out)["sizes"].values())
-        options = cluster_options(args)
     except USER_ERRORS as err:
         print(f"mcalflow summarize: error: {err}", file=sys.stderr)
         return 2
