@@ -62,7 +62,7 @@ def phases(sim: str, out: str, workers: int) -> tuple[list[tuple[str, float]], i
 
             path, source = next(iter(opened.sources.items()))
             warm_kernels(path, config, source=source, quiet=True)
-        mark("driver warm-up (or the server.s)")
+        mark("driver warm-up (without a server)")
         client = starting.result()
         mark("wait for cluster")
         plan = plan_run(spec, client=client, opened=opened)

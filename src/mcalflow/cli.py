@@ -60,10 +60,11 @@ def console() -> NoReturn:
     """
     try:
         code = main()
-    except SystemExit as err:  # argparse's --help and usage errors
-        code = err.code if isinstance(err.code, int) else (0 if err.code is None else 1)
-        if err.code is not None and not isinstance(err.code, int):
-            print(err.code, file=sys.stderr)
+    except SystemExit as err:  # argparse's --help and usage errors; sys.exit("message")
+        code = err.code or 0
+        if not isinstance(code, int):
+            print(code, file=sys.stderr)
+            code = 1
     for thread in threading.enumerate():
         if thread is not threading.main_thread() and not thread.daemon:
             thread.join()

@@ -37,8 +37,8 @@ def plot_run(out: str, sums: ShearSums, report: RunReport, shear=None) -> str:
     # say) is left alone, and nothing is registered with pyplot's figure manager
     fig = Figure(figsize=(15, 4.2))
     # fixed margins, room on the left of the third panel for the cuts (wrapped at 22
-    # characters): a layout engine ("tight") measures every text with an extra draw,
-    # half of the figure's 0.9 s
+    # characters): a layout engine ("tight") measures every text with an extra draw
+    # (the figure took 0.5 s with it, 0.27 s without)
     axes = fig.subplots(1, 3, width_ratios=(1, 1, 1.2),
                         gridspec_kw=dict(left=0.045, right=0.99, bottom=0.12, top=0.92,
                                          wspace=0.36))

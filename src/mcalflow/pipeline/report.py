@@ -68,8 +68,8 @@ def _format_mc(mc) -> str:
 def prefetch_figure_modules() -> threading.Thread:
     """Import the figure's modules (matplotlib, ~0.45 s) and draw a first, tiny figure
     (fonts, text layout: 0.1 s more on a first draw) in a daemon thread, for a driver
-    that waits on the workers meanwhile; join it before :func:`write_outputs`. No other
-    module imports matplotlib, so the thread does not race the caller's own imports.
+    that waits on the workers meanwhile; join it before :func:`write_outputs`. Nothing
+    else of a run imports matplotlib, so the thread does not race the caller's imports.
 
     Returns
     -------
