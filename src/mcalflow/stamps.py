@@ -233,30 +233,30 @@ class StampBatch:
         # a harmless stand-in so PSF moments and kernels of the flagged object stay finite
         jacobian[bad_jac] = pixel_jacobian()
 
-        weight = weight.copy()
-        bad_w = ~np.isfinite(weight) | (weight < 0)
-        flags[bad_w.any(axis=(1, 2))] |= F.BAD_WEIGHT
-        weight[bad_w] = 0.0
-        good = weight > 0
-        bad_pix = ~np.isfinite(image) & good
-        flags[bad_pix.any(axis=(1, 2))] |= F.BAD_IMAGE
-        flags[~good.any(axis=(1, 2))] |= F.NO_GOOD_PIXELS
-        finite_img = np.where(np.isfinite(image), image, 0.0)
-        empty = ~np.any((finite_img != 0) & good, axis=(1, 2))
-        flags[empty & good.any(axis=(1, 2))] |= F.EMPTY_IMAGE
-        if noise is not None:
-            flags[~np.isfinite(noise).all(axis=(1, 2))] |= F.BAD_NOISE
+        # here, not at the top: the driver of a run imports this module without numba
+        from mcalflow import stamps_nb as K
 
-        psf_ok = np.isfinite(psf).all(axis=(1, 2))
-        psf_sum = np.where(psf_ok, np.nansum(np.where(np.isfinite(psf), psf, 0), axis=(1, 2)), 0)
+        bits = K.pixel_checks(image, weight)
+        if (bits & K.BAD_WEIGHT).any():  # rare: only then a copy of the weights
+            weight = weight.copy()
+            with np.errstate(invalid="ignore"):
+                weight[~(np.isfinite(weight) & (weight >= 0))] = 0.0
+        for bit, flag in ((K.BAD_WEIGHT, F.BAD_WEIGHT), (K.BAD_IMAGE, F.BAD_IMAGE),
+                          (K.NO_GOOD, F.NO_GOOD_PIXELS), (K.EMPTY, F.EMPTY_IMAGE)):
+            flags[(bits & bit) != 0] |= flag
+        if noise is not None:
+            flags[~K.all_finite(noise)] |= F.BAD_NOISE
+
+        psf_ok = K.all_finite(psf)
+        with np.errstate(invalid="ignore", over="ignore"):  # the sums of bad PSFs are unused
+            psf_sum = np.where(psf_ok, psf.sum(axis=(1, 2)), 0.0)
         psf_ok &= psf_sum > 0
         flags[~psf_ok] |= F.BAD_PSF
-        # a PSF already at unit sum to rounding (as mcalflow writes them) is kept as
-        # given: dividing by a sum of 1 +/- 1e-16 again would flip last bits, and a
-        # write/read round trip would not be exact
         unit = psf_ok & (np.abs(psf_sum - 1.0) < PSF_UNIT_TOL)
-        norm = np.where(psf_ok & ~unit, psf_sum, 1.0)[:, None, None]
-        psf = np.where(psf_ok[:, None, None], psf / norm, 0.0)
+        if not unit.all():  # as mcalflow writes them, every PSF is: kept without a pass
+            norm = np.where(psf_ok & ~unit, psf_sum, 1.0)[:, None, None]
+            with np.errstate(invalid="ignore", over="ignore"):
+                psf = np.where(psf_ok[:, None, None], psf / norm, 0.0)
 
         outside = np.zeros(n, dtype=bool)
         for cen, size in ((row0, ny), (col0, nx), (psf_row0, py), (psf_col0, px)):

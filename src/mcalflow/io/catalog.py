@@ -96,7 +96,10 @@ def write_part(table: pa.Table, path: str | os.PathLike, provenance: dict | None
 
     def write(tmp: str) -> None:
         with open(tmp, "wb") as fh:
-            pq.write_table(table, fh)
+            # no dictionary pages: the columns are measured floats, nearly all distinct;
+            # building dictionaries only to drop them took 2/3 of the write (3.3 -> 1.2
+            # ms per 500-row part), and the file is 10% smaller without them
+            pq.write_table(table, fh, use_dictionary=False)
             fh.flush()
             os.fsync(fh.fileno())
 

@@ -238,10 +238,9 @@ class _StampReader:
 
     def read(self, hdu, dtype) -> np.ndarray:
         n = len(self.starts)
-        out = np.zeros((n,) + self.out_shape, dtype=dtype)
         idx = np.flatnonzero(self.ok & ~self.failed)
         if idx.size == 0:
-            return out
+            return np.zeros((n,) + self.out_shape, dtype=dtype)
         sizes = self.shapes[:, 0] * self.shapes[:, 1]
         lo = int(self.starts[idx].min())
         hi = int((self.starts[idx] + sizes[idx]).max())
@@ -252,9 +251,10 @@ class _StampReader:
             except OSError:  # e.g. a corrupt compressed tile: find the stamps it hits
                 flat = None
         if flat is not None and self._packed(idx, sizes, lo):
-            # the usual file: equal stamps back to back, nothing to pad; one reshape
-            out[:] = flat.reshape(out.shape)
-            return out
+            # the usual file: equal stamps back to back, nothing to pad; one reshape, and
+            # a copy only to convert the type
+            return flat.reshape((n,) + self.out_shape).astype(dtype, copy=False)
+        out = np.zeros((n,) + self.out_shape, dtype=dtype)
         errors = []
         for i in idx:
             s, size = int(self.starts[i]), int(sizes[i])

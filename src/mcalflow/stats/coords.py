@@ -55,9 +55,10 @@ def add_aligned(a: xr.Dataset, b: xr.Dataset) -> xr.Dataset | None:
     if not all(index.equals(b.indexes[name]) for name, index in a.indexes.items()):
         return None
     data = {}
-    for name, var in a.data_vars.items():
-        other = b[name]
-        if other.dims != var.dims:
+    va, vb = a.variables, b.variables  # Variables: a DataArray per name costs ~40 us
+    for name in a.data_vars:
+        x, y = va[name], vb[name]
+        if x.dims != y.dims:
             return None
-        data[name] = var.values + other.values
+        data[name] = x.values + y.values
     return a.copy(data=data)
