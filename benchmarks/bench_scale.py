@@ -179,10 +179,13 @@ def _throughput_child(n_links: int, work: str) -> dict:
 
     from mcalflow.config import MetacalConfig
     from mcalflow.pipeline import RunSpec, plan_run, run_survey
-    from mcalflow.pipeline.cluster import dask_client
+    from mcalflow.pipeline.cluster import dask_client, start_worker_server
 
     inputs = [os.path.join(work, "links", f"in{i:04d}.fits") for i in range(n_links)]
     out = tempfile.mkdtemp(dir=work, prefix="run-")
+    # as `mcalflow run` does: the workers fork from a server that loaded the run's kernels
+    start_worker_server(warm={"inputs": inputs[:1], "paired": False, "config": None,
+                              "overrides": {"seed": 2, "batch_size": 500}, "quiet": True})
     spec = RunSpec(inputs=inputs, out=out, config=MetacalConfig(seed=2), batch_size=500)
     with dask_client(workers=2, quiet=True) as client:
         worker_cpu0 = sum(client.run(time.process_time).values())
