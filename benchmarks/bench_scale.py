@@ -25,7 +25,10 @@ efficiency = rate / (2 x engine rate), and against two engine processes run at o
 than twice one), driver peak RSS, tasks, and the CPU seconds per
 object of the workers and of the driver against the engine's (CPU efficiency = engine
 CPU / (workers + driver CPU) per object: what the pipeline costs beyond measuring,
-readable on a shared machine where wall-clock rates are not). Each finished row is
+readable on a shared machine where wall-clock rates are not), and the in-run efficiency
+(the CPU seconds the workers spent in ``measure_batch`` during the run / (2 x wall): the
+share of the two cores the run measured with, free of the engine's speed measured at
+another moment). Each finished row is
 appended to ``--results`` so an interrupted run resumes where it stopped.
 """
 
@@ -173,6 +176,33 @@ def _fmt_plan(r: dict) -> str:
             f"peak RSS {r['peak_rss_mb']:6.0f} MB  run.json {r['run_json_kb']:6.0f} kB")
 
 
+#: CPU seconds the task threads of this worker spent in ``measure_batch`` (:func:`_count`)
+MEASURING = {"seconds": 0.0}
+
+
+def _count_measuring() -> None:
+    """In a worker: time every ``measure_batch`` call (thread CPU) into :data:`MEASURING`."""
+    import functools
+
+    import mcalflow.measurement as m
+
+    inner = m.measure_batch
+
+    @functools.wraps(inner)
+    def timed(*args, **kwargs):
+        t0 = time.thread_time()
+        try:
+            return inner(*args, **kwargs)
+        finally:
+            MEASURING["seconds"] += time.thread_time() - t0
+
+    m.measure_batch = timed  # graph.run_part imports it at call time
+
+
+def _measuring_seconds() -> float:
+    return MEASURING["seconds"]
+
+
 def _throughput_child(n_links: int, work: str) -> dict:
     """Run in a subprocess: the pipeline on LocalCluster(2) over ``n_links`` inputs."""
     import resource
@@ -188,17 +218,21 @@ def _throughput_child(n_links: int, work: str) -> dict:
                               "overrides": {"seed": 2, "batch_size": 500}, "quiet": True})
     spec = RunSpec(inputs=inputs, out=out, config=MetacalConfig(seed=2), batch_size=500)
     with dask_client(workers=2, quiet=True) as client:
+        client.run(sys.path.insert, 0, HERE)
+        client.run(_count_measuring)
         worker_cpu0 = sum(client.run(time.process_time).values())
         t0, cpu0 = time.perf_counter(), time.process_time()
         plan = plan_run(spec, client=client)
         result = run_survey(spec, client=client, progress=False, plan=plan)
         seconds, driver_cpu = time.perf_counter() - t0, time.process_time() - cpu0
         worker_cpu = sum(client.run(time.process_time).values()) - worker_cpu0
+        measuring = sum(client.run(_measuring_seconds).values())
     rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     return {"objects": plan.n_objects, "tasks": len(plan.tasks), "seconds": seconds,
             "rate": plan.n_objects / seconds, "peak_rss_mb": rss,
             "worker_cpu_ms": 1e3 * worker_cpu / plan.n_objects,
             "driver_cpu_ms": 1e3 * driver_cpu / plan.n_objects,
+            "measuring_share": measuring / (2 * seconds),
             "flagged": result.summary["flag_counts"]["flagged"]}
 
 
@@ -290,6 +324,9 @@ def _fmt_tp(r: dict) -> str:
         pair += (f"  (engine before/after the run: {r['engine_rates'][0]:.0f}/"
                  f"{r['engine_rates'][1]:.0f} alone, {r['engine_pair_rates'][0]:.0f}/"
                  f"{r['engine_pair_rates'][1]:.0f} two at once)")
+    if "measuring_share" in r:
+        cpu += (f"  in-run efficiency {r['measuring_share']:.2f} (the workers' CPU in "
+                "measure_batch / (2 x wall))")
     return (f"{r['objects']:>9.0e} objects {r['tasks']:>5} tasks  {r['seconds']:8.1f} s  "
             f"{r['rate']:7.0f} obj/s  engine alone {r['engine_rate']:6.0f} obj/s/core  "
             f"efficiency {r['efficiency']:.2f}  driver peak RSS {r['peak_rss_mb']:6.0f} MB"

@@ -36,6 +36,13 @@ PROBE = textwrap.dedent("""
             out["forked"] = seen(client)
         with dask_client(workers=1, quiet=True) as client:  # the server serves again
             out["forked_again"] = seen(client)
+        from mcalflow.pipeline import cluster
+        stamp = cluster._code_stamp
+        cluster._code_stamp = lambda: stamp()[1:]  # as if a source file were removed
+        out["same_code"] = start_worker_server()
+        with dask_client(workers=1, quiet=True) as client:
+            out["changed_code"] = seen(client)
+        cluster._code_stamp = stamp
         os.environ["MCALFLOW_PROBE"] = "changed"
         out["same_environment"] = start_worker_server()
         with dask_client(workers=1, quiet=True) as client:
@@ -73,6 +80,11 @@ def test_local_workers_fork_from_one_server_with_the_kernels_loaded(tmp_path):
 
     (again,) = out["forked_again"]
     assert again["ppid"] in parents
+    # once mcalflow's files change, workers spawn (and import them) instead of forking
+    # from a server that holds the old modules
+    assert out["same_code"] is False
+    (edited,) = out["changed_code"]
+    assert edited["ppid"] == driver and edited["kernels"] == 0
     # a cluster started after the environment changed spawns workers that see it
     assert out["same_environment"] is False
     (changed,) = out["changed_env"]

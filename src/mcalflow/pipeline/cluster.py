@@ -74,6 +74,8 @@ WORKER_SERVER_ENV = "MCALFLOW_WORKER_SERVER"
 #: and what it was asked to warm (:func:`_server_role`)
 _server_environ: dict[str, str] | None = None
 _server_warm: str | None = None
+#: mcalflow's source files when the server started (:func:`_code_stamp`)
+_server_code: tuple | None = None
 _server_lock = threading.Lock()
 
 #: host of every LocalCluster listener (scheduler, workers, nannies, dashboard)
@@ -496,12 +498,13 @@ def start_worker_server(warm: bool | dict = False) -> bool:
         True when the server runs with the present environment, so workers may fork
         from it, and (with ``warm``) was started with this ``warm``; False when the
         environment changed since it started (workers then spawn, and see the change),
+        when a source file of mcalflow changed since (spawned workers import it anew),
         or where there is no forkserver (Windows).
     """
     import multiprocessing
     from multiprocessing import forkserver
 
-    global _server_environ, _server_warm
+    global _server_environ, _server_warm, _server_code
     if "forkserver" not in multiprocessing.get_all_start_methods():  # Windows: spawn
         return False
     with _server_lock:
@@ -518,6 +521,7 @@ def start_worker_server(warm: bool | dict = False) -> bool:
             try:
                 multiprocessing.get_context("forkserver").set_forkserver_preload(
                     [WORKER_PRELOAD])
+                _server_code = _code_stamp()
                 forkserver.ensure_running()
                 _server_environ, _server_warm = environ, ours[WORKER_SERVER_ENV]
             finally:
@@ -528,9 +532,31 @@ def start_worker_server(warm: bool | dict = False) -> bool:
                         os.environ[key] = value
         if warm and _server_role(warm) != _server_warm:
             return False
+        if _code_stamp() != _server_code:  # mcalflow edited or reinstalled since
+            return False
         if _server_environ == dict(os.environ):  # the usual case: no need to read Dask's config
             return True
         return _user_environ(_server_environ) == _user_environ(os.environ)
+
+
+def _code_stamp() -> tuple:
+    """Path, size and modification time of every source file of the mcalflow package.
+
+    The server keeps the modules it imported at its start; once a file changes (an
+    edited or reinstalled mcalflow, e.g. in a notebook), its forks would measure with
+    the old code, so workers spawn instead and import the new one. ~1 ms.
+    """
+    import mcalflow
+
+    root = os.path.dirname(os.path.abspath(mcalflow.__file__))
+    out = []
+    for folder, dirs, files in os.walk(root):
+        dirs[:] = sorted(d for d in dirs if d != "__pycache__")
+        for name in sorted(files):
+            if name.endswith(".py"):
+                st = os.stat(os.path.join(folder, name))
+                out.append((os.path.join(folder, name), st.st_size, st.st_mtime_ns))
+    return tuple(out)
 
 
 def _server_role(warm: bool | dict) -> str:
