@@ -236,9 +236,11 @@ def _throughput_child(n_links: int, work: str) -> dict:
             "flagged": result.summary["flag_counts"]["flagged"]}
 
 
-def engine_rate(path: str, n: int = 1000, batch: int = 500, repeats: int = 3) -> tuple:
+def engine_rate(path: str, n: int = 1000, batch: int = 500, repeats: int = 3,
+                wait: bool = False) -> tuple:
     """Objects/s of ``measure_batch`` in this process on one core (best of ``repeats``),
-    and its CPU milliseconds per object (best of ``repeats``)."""
+    and its CPU milliseconds per object (best of ``repeats``); ``wait``: once the kernels
+    are loaded, print ``ready`` and wait for a line on stdin before timing."""
     from mcalflow.config import MetacalConfig
     from mcalflow.io import MEDSFile
     from mcalflow.measurement import measure_batch
@@ -246,6 +248,9 @@ def engine_rate(path: str, n: int = 1000, batch: int = 500, repeats: int = 3) ->
     src, cfg = MEDSFile(path), MetacalConfig(seed=2)
     batches = [src.read_batch(s, min(n, s + batch)) for s in range(0, n, batch)]
     measure_batch(batches[0], cfg)  # compile / load kernels
+    if wait:
+        print("ready", flush=True)
+        sys.stdin.readline()
     best = best_cpu = np.inf
     for _ in range(repeats):
         t0, c0 = time.perf_counter(), time.process_time()
@@ -261,10 +266,18 @@ def concurrent_engine_rate(path: str, procs: int = 2) -> float:
     on its own core: what the machine's cores give together (on a virtual machine two
     vCPUs need not run two processes at twice the speed of one)."""
     code = (f"import sys, json; sys.path.insert(0, {HERE!r}); import bench_scale as b; "
-            f"print(json.dumps(b.engine_rate({path!r}, n=2000, repeats=3)))")
+            f"print(json.dumps(b.engine_rate({path!r}, n=2000, repeats=3, wait=True)))")
     env = {**os.environ, "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1"}
-    children = [subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE,
-                                 text=True, env=env) for _ in range(procs)]
+    children = [subprocess.Popen([sys.executable, "-c", code], stdin=subprocess.PIPE,
+                                 stdout=subprocess.PIPE, text=True, env=env)
+                for _ in range(procs)]
+    # timed together: each starts once all have loaded their kernels (the imports and
+    # loading take different times, and a repeat run alone would be the faster one)
+    for c in children:
+        assert c.stdout.readline().strip() == "ready"
+    for c in children:
+        c.stdin.write("go\n")
+        c.stdin.flush()
     rates = [json.loads(c.communicate()[0].strip().splitlines()[-1])[0] for c in children]
     return float(sum(rates))
 
