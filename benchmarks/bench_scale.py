@@ -100,10 +100,29 @@ def write_header_meds(path: str, n: int, box: int = 8) -> None:
             f.write(pix, extname=ext)
 
 
+def peak_rss_mb() -> float:
+    """This process's peak resident memory in MiB, since it started its program.
+
+    Linux's ``ru_maxrss`` survives fork and exec: a child started by a process that once
+    held 450 MB reports at least 450 MB (every row of this benchmark's throughput table
+    read 457.5 MB until session 10, the parent's peak from timing the engine). The high
+    water mark of the process's own address space (``VmHWM``) starts afresh at exec.
+    """
+    try:
+        with open("/proc/self/status") as fh:
+            for line in fh:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) / 1024  # kB -> MiB
+    except OSError:
+        pass
+    import resource  # elsewhere: an upper bound (see above)
+
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+
 def _plan_child(kind: str, n_inputs: int, work: str, check: str) -> dict:
     """Run in a subprocess: plan ``n_inputs`` inputs, report times and peak RSS."""
     import contextlib
-    import resource
 
     from mcalflow.config import MetacalConfig
     from mcalflow.pipeline import RunSpec, plan_run
@@ -127,7 +146,7 @@ def _plan_child(kind: str, n_inputs: int, work: str, check: str) -> dict:
         opened = type(opened)(checked, opened.fingerprints, opened.halves, opened.shear)
         plan = plan_run(spec, opened=opened)  # tasks, patches, run.json
         t3 = time.perf_counter()
-    rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # KiB -> MiB
+    rss = peak_rss_mb()
     return {"kind": kind, "check": check if kind == "meds" else "-", "objects": plan.n_objects,
             "inputs": n_inputs, "parts": plan.n_parts, "tasks": len(plan.tasks),
             "driver_seconds": (t1 - t0) + (t3 - t2), "check_seconds": t2 - t1,
@@ -205,8 +224,6 @@ def _measuring_seconds() -> float:
 
 def _throughput_child(n_links: int, work: str) -> dict:
     """Run in a subprocess: the pipeline on LocalCluster(2) over ``n_links`` inputs."""
-    import resource
-
     from mcalflow.config import MetacalConfig
     from mcalflow.pipeline import RunSpec, plan_run, run_survey
     from mcalflow.pipeline.cluster import dask_client, start_worker_server
@@ -227,7 +244,7 @@ def _throughput_child(n_links: int, work: str) -> dict:
         seconds, driver_cpu = time.perf_counter() - t0, time.process_time() - cpu0
         worker_cpu = sum(client.run(time.process_time).values()) - worker_cpu0
         measuring = sum(client.run(_measuring_seconds).values())
-    rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    rss = peak_rss_mb()
     return {"objects": plan.n_objects, "tasks": len(plan.tasks), "seconds": seconds,
             "rate": plan.n_objects / seconds, "peak_rss_mb": rss,
             "worker_cpu_ms": 1e3 * worker_cpu / plan.n_objects,
