@@ -67,3 +67,60 @@ def test_structural_errors_are_clear():
 def test_flagstr_names_bits():
     assert F.flagstr(F.NO_ATTEMPT | F.BAD_PSF) == "NO_ATTEMPT|BAD_PSF"
     assert F.flagstr(0) == ""
+
+
+def _reference_flags(image, weight, psf, noise):
+    """The pixel rules of ``StampBatch.from_arrays``'s docstring, object by object."""
+    out = []
+    for img, w, p, nz in zip(image, weight, psf, noise, strict=True):
+        bits = 0
+        bad_w = ~np.isfinite(w) | (w < 0)
+        good = ~bad_w & (w > 0)
+        if bad_w.any():
+            bits |= F.BAD_WEIGHT
+        if (~np.isfinite(img) & good).any():
+            bits |= F.BAD_IMAGE
+        if not good.any():
+            bits |= F.NO_GOOD_PIXELS
+        elif not (np.isfinite(img) & (img != 0) & good).any():
+            bits |= F.EMPTY_IMAGE
+        if not np.isfinite(nz).all():
+            bits |= F.BAD_NOISE
+        if not (np.isfinite(p).all() and p.sum() > 0):
+            bits |= F.BAD_PSF
+        out.append(bits)
+    return np.array(out)
+
+
+def test_pixel_checks_follow_the_documented_rules_and_leave_the_inputs_alone():
+    rng = np.random.default_rng(7)
+    for _ in range(60):
+        n, ny, nx = rng.integers(1, 7), rng.integers(4, 14), rng.integers(4, 14)
+        image = rng.normal(size=(n, ny, nx))
+        weight = rng.uniform(0, 2, size=(n, ny, nx))
+        psf = rng.uniform(0, 1, size=(n, 5, 5))
+        noise = rng.normal(size=(n, ny, nx))
+        junk = {"image": (image, [np.nan, np.inf, -np.inf, 0.0]),
+                "weight": (weight, [np.nan, np.inf, -1.0, 0.0, -0.0]),
+                "psf": (psf, [np.nan, np.inf, -9.0]), "noise": (noise, [np.nan, np.inf])}
+        for arr, values in junk.values():
+            for _ in range(rng.integers(0, 4)):
+                index = tuple(rng.integers(0, s) for s in arr.shape)
+                arr[index] = values[rng.integers(len(values))]
+        if rng.uniform() < 0.3:
+            weight[0] = 0.0
+        if rng.uniform() < 0.3:
+            image[-1][weight[-1] > 0] = 0.0
+        given = {name: arr.copy() for name, (arr, _) in junk.items()}
+        batch = StampBatch.from_arrays(image, weight, psf, noise=noise)
+        np.testing.assert_array_equal(batch.input_flags,
+                                      _reference_flags(image, weight, psf, noise))
+        for name, (arr, _) in junk.items():  # the caller's arrays are not modified
+            np.testing.assert_array_equal(arr, given[name])
+        # bad weights become 0 in the batch; the PSFs that pass have unit sum
+        bad_w = ~np.isfinite(weight) | (weight < 0)
+        assert np.all(batch.weight[bad_w] == 0.0)
+        np.testing.assert_array_equal(batch.weight[~bad_w], weight[~bad_w])
+        ok = (batch.input_flags & F.BAD_PSF) == 0
+        np.testing.assert_allclose(batch.psf[ok].sum(axis=(1, 2)), 1.0, rtol=1e-12)
+        assert np.all(batch.psf[~ok] == 0.0)

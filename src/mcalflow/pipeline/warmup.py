@@ -91,10 +91,6 @@ def warm_kernels(path: str, config: MetacalConfig, start: int = 0, quiet: bool =
     if source is not None and has_rows(source):  # rows, not stamps: nothing to compile
         return 0.0
     source = source if source is not None else open_input(path)
-    batch = source.read_batch(start, min(len(source), start + 2))
-    if trust_marker and _is_marked(config, batch):
-        return 0.0
-    load_tables()  # imports GalSim: not compiling, so not inside the timed notice
     t0 = time.perf_counter()
     done = threading.Event()
     compiling = _CompileListener()
@@ -108,6 +104,11 @@ def warm_kernels(path: str, config: MetacalConfig, start: int = 0, quiet: bool =
     thread.start()
     try:
         with event.install_listener("numba:compile", compiling):
+            # reading compiles too (the batch's pixel checks, mcalflow.stamps_nb)
+            batch = source.read_batch(start, min(len(source), start + 2))
+            if trust_marker and _is_marked(config, batch):
+                return 0.0
+            load_tables()  # imports GalSim (no compiling): only when measuring
             measure_batch(batch, config)
     finally:
         compiled = compiling.started.is_set()
