@@ -252,8 +252,11 @@ class StampBatch:
             psf_sum = np.where(psf_ok, psf.sum(axis=(1, 2)), 0.0)
         psf_ok &= psf_sum > 0
         flags[~psf_ok] |= F.BAD_PSF
+        # a PSF already at unit sum to rounding (as mcalflow writes them) is kept as
+        # given: dividing by a sum of 1 +/- 1e-16 again would flip last bits, and a
+        # write/read round trip would not be exact; a batch of such PSFs needs no pass
         unit = psf_ok & (np.abs(psf_sum - 1.0) < PSF_UNIT_TOL)
-        if not unit.all():  # as mcalflow writes them, every PSF is: kept without a pass
+        if not unit.all():
             norm = np.where(psf_ok & ~unit, psf_sum, 1.0)[:, None, None]
             with np.errstate(invalid="ignore", over="ignore"):
                 psf = np.where(psf_ok[:, None, None], psf / norm, 0.0)
