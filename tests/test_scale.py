@@ -16,7 +16,17 @@ from mcalflow.config import MetacalConfig
 from mcalflow.io import list_parts, read_catalog, write_meds
 from mcalflow.pipeline import RunSpec, plan_run, run_survey, summarize_catalog
 from mcalflow.pipeline.cluster import dask_client
-from mcalflow.pipeline.graph import InputPlan, Layout, SumsSpec, plan_tasks, task_parts
+from mcalflow.pipeline.graph import (
+    MAX_TASKS,
+    MIN_TASKS,
+    TASK_OBJECTS,
+    InputPlan,
+    Layout,
+    SumsSpec,
+    plan_tasks,
+    task_parts,
+    task_size,
+)
 from mcalflow.stamps import StampBatch
 from mcalflow.stats.sums import ShearSums
 from mcalflow.testing import assert_tables_equal
@@ -65,6 +75,32 @@ def test_plan_tasks_cover_every_part_once_in_order():
             [(p.input, p.start, p.stop, p.token) for p in every]
         sizes = [len(task_parts(t, layout)) for t in tasks]
         assert all(s == sizes[0] for s in sizes[:-1]) and sizes[-1] <= sizes[0]
+
+
+def test_tasks_hold_enough_objects_and_small_runs_still_spread():
+    """Tasks of many small parts are filled to TASK_OBJECTS objects (the per-task cost of
+    the driver and the event loops stays small), yet a run keeps MIN_TASKS tasks when it
+    has that many parts, and never more than max_tasks."""
+    fp = {"size": 0, "mtime_ns": 0, "hash": "x"}
+    for batch, n_inputs, n in ((100, 40, 5_000), (500, 3, 70_000), (100, 2, 1_000),
+                               (7, 1, 20_000), (3_000, 5, 100_000)):
+        inputs = [InputPlan(f"in{i}", n, fp) for i in range(n_inputs)]
+        layout = Layout("cat", batch, "key")
+        n_parts = n_inputs * -(-n // batch)
+        for max_tasks in (MAX_TASKS, 50):
+            tasks = plan_tasks(inputs, batch, max_tasks)
+            sizes = [task_size(t, batch) for t in tasks]
+            assert sizes == [len(task_parts(t, layout)) for t in tasks]
+            assert len(tasks) <= max_tasks and sum(sizes) == n_parts
+            per = sizes[0]
+            assert all(s == per for s in sizes[:-1]) and sizes[-1] <= per
+            if n_parts >= MIN_TASKS and max_tasks >= MIN_TASKS:
+                assert len(tasks) >= MIN_TASKS
+            # full tasks, or one part more per task would leave too few tasks
+            assert (per * batch >= TASK_OBJECTS or -(-n_parts // (per + 1)) < MIN_TASKS
+                    or n_parts < MIN_TASKS and per == 1)
+            if per > 1:  # filled no further than needed (or than max_tasks asks)
+                assert (per - 1) * batch < TASK_OBJECTS or -(-n_parts // (per - 1)) > max_tasks
 
 
 def test_a_paired_design_is_cut_range_by_range():

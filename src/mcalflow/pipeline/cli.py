@@ -164,7 +164,7 @@ def _run(args: argparse.Namespace) -> int:
 
 def _dry_run(spec, args: argparse.Namespace) -> int:
     """Print the plan and a time estimate; write nothing, start no cluster."""
-    from mcalflow.pipeline.graph import partition_size
+    from mcalflow.pipeline.graph import task_size
     from mcalflow.pipeline.plan import plan_run
     from mcalflow.pipeline.warmup import measure_rate
 
@@ -174,9 +174,10 @@ def _dry_run(spec, args: argparse.Namespace) -> int:
     first = plan.inputs[0]
     rate = measure_rate(first.path, spec.config, source=first.source)
     workers = None if args.scheduler or getattr(args, "cluster_file", None) else args.workers
+    largest = max((task_size(t, spec.batch_size) for t in plan.tasks), default=0)
     print(f"inputs   {len(plan.inputs)}\nobjects  {plan.n_objects}\nparts    {plan.n_parts} "
           f"(batch size {spec.batch_size})\ntasks    {len(plan.tasks)} measuring tasks "
-          f"(up to {partition_size(plan.n_parts)} parts each)\npatches  {plan.patches}\n"
+          f"(up to {largest} parts each)\npatches  {plan.patches}\n"
           f"planned  in {seconds:.2f} s")
     per_core = f"{rate:.0f} objects/s on one core of this machine"
     if workers:

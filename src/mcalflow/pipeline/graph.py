@@ -44,9 +44,15 @@ from mcalflow.stats.report import REPORT_COLUMNS, RunReport
 from mcalflow.stats.sums import ShearSums, required_columns
 
 #: most tasks in one graph: a scheduler holds a few thousand tasks with ease, while one
-#: task per part would be 2e6 tasks for 1e9 objects at 500 per part. Below this many
-#: parts every task is one part.
+#: task per part would be 2e6 tasks for 1e9 objects at 500 per part.
 MAX_TASKS = 4096
+#: objects a task should hold once a run has enough of them (:func:`partition_size`):
+#: each task costs ~10 ms of the driver's and the workers' event loops, 1-2% of a task
+#: of this size (about 2 s of one core)
+TASK_OBJECTS = 2000
+#: a run keeps at least this many tasks (when it has that many parts), so that small
+#: runs still spread over the workers and report progress
+MIN_TASKS = 64
 #: most members of one paired design (+/-g, +/-noise, 90-degree rotations: 8) that are
 #: cut into tasks range by range (:func:`plan_tasks`); more inputs are tiles of a survey,
 #: cut input by input so that a task reads few files
@@ -205,14 +211,14 @@ def plan_tasks(inputs: list[InputPlan], batch_size: int,
     every member and sums taken while the run is in flight (the live dashboard) pair
     them; any other set of inputs is cut input by input. O(inputs + tasks): parts are
     never listed. The grouping depends only on the inputs, the batch size and
-    ``max_tasks``.
+    ``max_tasks`` (never on the cluster, so the sums' order of addition does not either).
     """
     if batch_size < 1:
         raise McalflowValueError("batch size must be >= 1", batch_size)
     if is_design(inputs):
         return design_tasks(inputs, batch_size, max_tasks)
     counts = [-(-inp.n // batch_size) for inp in inputs]
-    per_task = partition_size(sum(counts), max_tasks)
+    per_task = partition_size(sum(counts), batch_size, max_tasks)
     tasks, current, room = [], [], per_task
     for inp, count in zip(inputs, counts, strict=True):
         first = 0
@@ -261,15 +267,32 @@ def design_tasks(inputs: list[InputPlan], batch_size: int,
         raise McalflowValueError("the members of a design have one length", sorted(sizes))
     n = sizes.pop()
     n_ranges = -(-n // batch_size)
-    per = partition_size(n_ranges, max_tasks)
+    per = partition_size(n_ranges, batch_size * len(inputs), max_tasks)
     return [Task(tuple((inp, r * batch_size, min(n, (r + 1) * batch_size))
                        for r in range(first, min(first + per, n_ranges)) for inp in inputs))
             for first in range(0, n_ranges, per)]
 
 
-def partition_size(n_parts: int, max_tasks: int = MAX_TASKS) -> int:
-    """Parts per task: one while there are at most ``max_tasks`` parts, then more."""
-    return max(1, -(-n_parts // max_tasks))
+def partition_size(n_parts: int, part_objects: int, max_tasks: int = MAX_TASKS) -> int:
+    """Parts per task: enough for :data:`TASK_OBJECTS` objects while that leaves at least
+    :data:`MIN_TASKS` tasks, and always enough for at most ``max_tasks`` tasks.
+
+    Parameters
+    ----------
+    n_parts : int
+        Parts (for a paired design, object ranges) to cut.
+    part_objects : int
+        Objects per part (per range: the batch size times the design's members).
+    max_tasks : int
+    """
+    fill = -(-TASK_OBJECTS // max(1, part_objects))
+    spread = max(1, (n_parts - 1) // (MIN_TASKS - 1))  # the most that keeps MIN_TASKS
+    return max(1, -(-n_parts // max_tasks), min(fill, spread))
+
+
+def task_size(task: Task, batch_size: int) -> int:
+    """The number of parts of a task (without listing them)."""
+    return sum(-(-(stop - start) // batch_size) for _, start, stop in task.segments)
 
 
 def task_parts(task: Task, layout: Layout) -> list[Part]:
