@@ -52,12 +52,10 @@ KERNEL_WIDTH = 6
 #: where it is off the pixel lattice (else zero or unused), so that a tap's sums are one
 #: 8-float vector; a point's gathered values keep the same layout
 NLANE = 8
-#: terms of the per-tap polynomial approximating the kernel (degree 7), a compile-time
+#: terms of the per-tap polynomial approximating the kernel (degree 8), a compile-time
 #: constant like the width: the Horner chain is then unrolled and the row tables'
-#: evaluation vectorises over the row's points (5x faster than a run-time degree).
-#: Degree 7 fits the kernel within 4.3e-7 (degree 8: 3.9e-7; the kernel's cut at its
-#: edge limits both) and the passes' kernel within 1.5e-7, for 30% less Horner work
-POLY_TERMS = 8
+#: evaluation vectorises over the row's points (5x faster than a run-time degree)
+POLY_TERMS = 9
 
 
 def _compile_with_slp(dispatcher: Any) -> Any:
