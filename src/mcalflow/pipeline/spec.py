@@ -26,6 +26,12 @@ from mcalflow.stats.sums import DEFAULT_CUTS
 RUN_JSON = "run.json"
 #: keys of run.yaml that are not MetacalConfig fields
 RUN_KEYS = ("cuts", "npatch", "batch_size")
+#: default objects per part: each part costs ~11 ms of a worker beyond measuring (open,
+#: sums and report, the Parquet write and its fsyncs) and the engine's last chunk of a
+#: part is partly empty, so 100 objects per part cost 14% more CPU per object than 500
+#: (0.15 against 0.06 ms per object outside measuring); 500 is ~0.5 s of one core,
+#: still a small unit to redo on a resume
+BATCH_SIZE = 500
 #: how to start afresh, in every refusal
 AFRESH = "start afresh with --overwrite (replaces the run in it) or use a new --out directory"
 
@@ -46,7 +52,8 @@ class RunSpec:
     npatch : int
         Jackknife patches (``patch`` column modulo npatch).
     batch_size : int
-        Objects per part.
+        Objects per part (one Parquet file, the unit of resuming). Default
+        :data:`BATCH_SIZE`.
     paired : bool
         Read ``sim.json`` and keep the +g / -g halves apart.
     shear : (float, float) or None
@@ -60,7 +67,7 @@ class RunSpec:
     config: MetacalConfig = field(default_factory=MetacalConfig)
     cuts: tuple[str, ...] = DEFAULT_CUTS
     npatch: int = 100
-    batch_size: int = 100
+    batch_size: int = BATCH_SIZE
     paired: bool = False
     shear: tuple[float, float] | None = None
     overwrite: bool = False
@@ -101,7 +108,7 @@ def load_config(path: str | None, overrides: dict) -> tuple[MetacalConfig, dict]
         if not isinstance(data, dict):
             raise RunError(f"{path}: expected a mapping of options")
     data.update({k: v for k, v in overrides.items() if v is not None})
-    run = {"cuts": list(DEFAULT_CUTS), "npatch": 100, "batch_size": 100}
+    run = {"cuts": list(DEFAULT_CUTS), "npatch": 100, "batch_size": BATCH_SIZE}
     for key in RUN_KEYS:
         if key in data:
             run[key] = data.pop(key)
