@@ -123,6 +123,16 @@ def test_resume_refuses_a_different_configuration(meds_path, tmp_path):
         run_survey(spec, progress=False)
 
 
+def test_a_different_batch_size_is_refused_with_the_option_that_resumes(meds_path, tmp_path):
+    """A run begun at another batch size (e.g. before the default changed) names the
+    option that resumes it, and following the advice does."""
+    first, _ = _run(meds_path, tmp_path / "run", batch_size=16)
+    with pytest.raises(ValueError, match="different batch_size .*pass --batch-size 16; or"):
+        _run(meds_path, tmp_path / "run", batch_size=32)
+    again, _ = _run(meds_path, tmp_path / "run", batch_size=16)
+    assert again["resumed_parts"] == again["parts"] == first["parts"]
+
+
 def test_resume_refuses_parts_of_another_numerics_version(meds_path, tmp_path, monkeypatch):
     """Parts measured by an mcalflow whose numbers differ are never mixed with new ones:
     resuming is refused, and summarize reads the run with the version it recorded."""

@@ -172,8 +172,13 @@ def check_same_run(spec: RunSpec, inputs, fingerprints: dict[str, dict]) -> None
            "cuts": list(spec.cuts), "npatch": spec.npatch}
     for key, value in new.items():
         if old.get(key) != value:
+            # a single-number option can simply be given again (e.g. a run begun before
+            # the default batch size changed)
+            again = (f"to resume it, pass --{key.replace('_', '-')} {old[key]}; or "
+                     if key in ("batch_size", "npatch") and isinstance(old.get(key), int)
+                     else "")
             raise RunError(f"{spec.out} holds a run with a different {key} "
-                             f"({old.get(key)!r} != {value!r}); {AFRESH}")
+                             f"({old.get(key)!r} != {value!r}); {again}{AFRESH}")
     if old.get("numerics") != NUMERICS_VERSION:
         was = ("an mcalflow from before numerics versions" if old.get("numerics") is None
                else f"numerics version {old['numerics']}")
