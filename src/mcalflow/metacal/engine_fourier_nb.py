@@ -239,8 +239,8 @@ def _uhat_ratio_row(mt, rot_t, ky, lo, hi, dk_out, table, dk, out, jtab, ftab, v
     tabulated 1-d transform of the x interpolant (linear interpolation in ``|k|``, zero
     beyond the table) at each of the four coordinates. It depends on the geometry only
     and is tabulated with the weights, for ``lo <= ix <= hi``. Three loops (positions,
-    table reads, ratio) so that the table reads vectorise as gathers; ``jtab``, ``ftab``,
-    ``vtab`` (4, > hi) are scratch.
+    table reads, ratio) so that the table reads vectorise as gathers; ``jtab`` (int32),
+    ``ftab``, ``vtab`` (4, > hi) are scratch.
     """
     lim = table.shape[0] - 1
     for ix in range(lo, hi + 1):
@@ -255,7 +255,7 @@ def _uhat_ratio_row(mt, rot_t, ky, lo, hi, dk_out, table, dk, out, jtab, ftab, v
             u = abs(k) / dk
             inside = u < lim
             us = u if inside else 0.0
-            j = int(us)
+            j = np.int32(us)  # int32: AVX2 converts 4 at once (int64: one by one)
             jtab[np.uint64(c), ui] = j
             ftab[np.uint64(c), ui] = (us - j) if inside else np.nan  # NaN: beyond the table
     for c in range(4):
@@ -573,7 +573,7 @@ def metacal_spectra(grids, sets, geometry, drawing, out, bad):
     # per set and row: the columns inside the PSF maxk circle
     rlo = np.zeros((nsets, 2 * hmax + 1), np.int64)
     rhi = np.zeros((nsets, 2 * hmax + 1), np.int64)
-    ujtab = np.empty((4, hmax + 1), np.int64)
+    ujtab = np.empty((4, hmax + 1), np.int32)
     uftab = np.empty((4, hmax + 1))
     uvtab = np.empty((4, hmax + 1))
     for i in range(half.shape[0]):
