@@ -47,7 +47,7 @@ from mcalflow.stats.sums import ShearSums, required_columns
 #: task per part would be 2e6 tasks for 1e9 objects at 500 per part.
 MAX_TASKS = 4096
 #: objects a task should hold once a run has enough of them (:func:`partition_size`):
-#: each task costs ~10 ms of the driver's and the workers' event loops, 1-2% of a task
+#: each task costs ~10 ms of the driver's and the workers' event loops, ~0.5% of a task
 #: of this size (about 2 s of one core)
 TASK_OBJECTS = 2000
 #: a run keeps at least this many tasks (when it has that many parts), so that small
