@@ -190,3 +190,39 @@ def test_adding_sums_of_one_layout_equals_the_aligned_sum():
     ref = (x + y).sortby("patch")
     ref.attrs = dict(a.dataset.attrs)
     assert (a + b).dataset.identical(ref)
+
+
+def test_sums_estimates_and_netcdf_do_not_import_dask_array():
+    # mcalflow._xr answers xarray's "is this a dask array?" without importing dask.array
+    # (~0.35 s in every process of a run)
+    import subprocess
+    import sys
+
+    code = ("import sys; from mcalflow.stats.sums import ShearSums; "
+            "from mcalflow.testing import synthetic_catalog; "
+            "s = ShearSums.from_table(synthetic_catalog(500, seed=1, npatch=5), ['all'], "
+            "patch='patch'); s = s + s; s.estimate(); s.to_netcdf(); "
+            "print('dask.array' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         check=True).stdout
+    assert out.strip() == "False"
+
+
+def test_xarray_still_knows_dask_arrays():
+    # the lazy answer is the true one once dask.array exists: a masked dask array is
+    # filled (masked -> NaN) by xr.Variable only when recognised as a dask array
+    import dask.array as da
+    from xarray.namedarray.pycompat import array_type
+
+    from mcalflow._xr import LAZY_DASK, xr
+
+    assert LAZY_DASK
+    lazy = array_type("dask")
+    masked = da.ma.masked_array(da.arange(4.0, chunks=2), mask=[False, True, False, False])
+    for obj in (masked, da.ones(3, chunks=2)):
+        assert isinstance(obj, lazy)
+    for obj in (np.ones(3), np.ma.masked_array([1.0])):
+        assert not isinstance(obj, lazy)
+    var = xr.Variable("x", masked)
+    assert var.chunks == ((2, 2),)
+    np.testing.assert_array_equal(np.isnan(var.values), [False, True, False, False])

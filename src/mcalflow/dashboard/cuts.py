@@ -21,8 +21,7 @@ import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
-import xarray as xr
-
+from mcalflow._xr import xr
 from mcalflow.errors import CutError
 from mcalflow.io.catalog import write_bytes_atomic
 from mcalflow.pipeline.cluster import dask_client

@@ -15,8 +15,8 @@ from __future__ import annotations
 import os
 
 import numpy as np
-import xarray as xr
 
+from mcalflow._xr import xr
 from mcalflow.errors import InputNotFoundError, ZarrStoreError
 from mcalflow.io.protocol import check_range, input_stem
 from mcalflow.stamps import StampBatch

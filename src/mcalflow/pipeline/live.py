@@ -36,8 +36,8 @@ from dataclasses import asdict, dataclass, field, replace
 from functools import reduce
 
 import numpy as np
-import xarray as xr
 
+from mcalflow._xr import xr
 from mcalflow.errors import InputError
 from mcalflow.io.catalog import write_bytes_atomic
 from mcalflow.pipeline.graph import SumsSpec, Totals, build_graph, run_task

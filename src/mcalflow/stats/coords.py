@@ -12,7 +12,8 @@ from __future__ import annotations
 from functools import lru_cache
 
 import numpy as np
-import xarray as xr
+
+from mcalflow._xr import xr
 
 
 def cached_coords(coords: dict) -> xr.Coordinates:

@@ -21,8 +21,8 @@ from dataclasses import dataclass
 
 import numpy as np
 import pandas as pd
-import xarray as xr
 
+from mcalflow._xr import xr
 from mcalflow.stats import shear
 from mcalflow.stats.shear import (
     SHEARS,

@@ -24,8 +24,8 @@ each metacal type.
 from __future__ import annotations
 
 import numpy as np
-import xarray as xr
 
+from mcalflow._xr import xr
 from mcalflow.config import TYPES
 from mcalflow.flags import FLAG_NAMES
 from mcalflow.stats.coords import add_aligned, cached_coords

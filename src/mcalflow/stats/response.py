@@ -14,8 +14,8 @@ from dataclasses import dataclass
 
 import numpy as np
 import pandas as pd
-import xarray as xr
 
+from mcalflow._xr import xr
 from mcalflow.stats.shear import (
     jackknife_covariance,
     jackknife_shear,

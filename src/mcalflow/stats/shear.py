@@ -35,8 +35,8 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
-import xarray as xr
 
+from mcalflow._xr import xr
 from mcalflow.config import TYPES
 from mcalflow.stats.sums import COMPS, HALVES, ShearSums
 

@@ -30,8 +30,8 @@ from pathlib import Path
 
 import dask
 import numpy as np
-import xarray as xr
 
+from mcalflow._xr import xr
 from mcalflow.config import TYPES
 from mcalflow.stats.accumulate import COMP_VARS, TYPE_VARS, accumulate
 from mcalflow.stats.coords import add_aligned, cached_coords
