@@ -63,6 +63,9 @@ def phases(sim: str, out: str, workers: int) -> tuple[list[tuple[str, float]], i
             path, source = next(iter(opened.sources.items()))
             warm_kernels(path, config, source=source, quiet=True)
         mark("driver warm-up (without a server)")
+        from mcalflow.pipeline.report import prefetch_figure_modules
+
+        prefetch_figure_modules()  # as the CLI: while the server loads the kernels
         client = starting.result()
         mark("wait for cluster")
         plan = plan_run(spec, client=client, opened=opened)

@@ -104,7 +104,7 @@ def _run(args: argparse.Namespace) -> int:
         # imported before the cluster thread starts: two threads importing dask's modules
         # at once can meet one half-initialised (an ImportError, seen in fresh processes)
         from mcalflow.pipeline.plan import open_inputs, plan_run
-        from mcalflow.pipeline.report import format_summary
+        from mcalflow.pipeline.report import format_summary, prefetch_figure_modules
         from mcalflow.pipeline.run import run_survey
 
         if args.dashboard:  # Panel and Bokeh (~3 s), here for the same reason
@@ -127,6 +127,9 @@ def _run(args: argparse.Namespace) -> int:
 
             path, source = next(iter(opened.sources.items()))
             warm_kernels(path, spec.config, source=source, quiet=args.no_progress)
+        # the figure's modules now, on the core the worker server leaves idle while it
+        # loads the kernels, rather than beside the measuring workers
+        prefetch_figure_modules()
     except USER_ERRORS as err:
         hold.close()
         print(f"mcalflow run: error: {err}", file=sys.stderr)

@@ -65,16 +65,26 @@ def _format_mc(mc) -> str:
     return "\n".join(rows)
 
 
+_prefetch: threading.Thread | None = None
+_prefetch_lock = threading.Lock()
+
+
 def prefetch_figure_modules() -> threading.Thread:
     """Import the figure's modules (matplotlib, ~0.45 s) and draw a first, tiny figure
     (fonts, text layout: 0.1 s more on a first draw) in a daemon thread, for a driver
-    that waits on the workers meanwhile; join it before :func:`write_outputs`. Nothing
-    else of a run imports matplotlib, so the thread does not race the caller's imports.
+    that waits meanwhile; join it before :func:`write_outputs`. Once per process: later
+    calls return the same thread (``mcalflow run`` starts it while the workers' server
+    finishes loading, before the workers measure; :func:`~mcalflow.pipeline.run.run_survey`
+    calls it again). matplotlib shares no module with what a run imports meanwhile
+    (Dask's dashboard, Bokeh: the stdlib's ``shlex`` only), so the thread does not race
+    the caller's imports.
 
     Returns
     -------
     threading.Thread
     """
+    global _prefetch
+
     def load() -> None:
         from matplotlib.backends.backend_agg import FigureCanvasAgg
         from matplotlib.figure import Figure
@@ -85,9 +95,12 @@ def prefetch_figure_modules() -> threading.Thread:
         fig.subplots().set(title="t", xlabel="x")
         FigureCanvasAgg(fig).draw()
 
-    thread = threading.Thread(target=load, name="mcalflow-figure-imports", daemon=True)
-    thread.start()
-    return thread
+    with _prefetch_lock:
+        if _prefetch is None:
+            _prefetch = threading.Thread(target=load, name="mcalflow-figure-imports",
+                                         daemon=True)
+            _prefetch.start()
+        return _prefetch
 
 
 def write_outputs(out: str, sums: ShearSums, report: RunReport, summary: dict,
