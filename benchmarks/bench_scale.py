@@ -18,7 +18,8 @@ driver's seconds, the layout-check wave's seconds, and the driver's peak RSS.
 ``throughput``: ``mcalflow run``'s pipeline on LocalCluster(2) at 1e4, 1e5, 1e6 objects
 (the inputs are symbolic links to one tiled MEDS file of 1e4 objects, so disk stays
 small; ids repeat across links, which the pipeline does not mind) against the engine
-alone (``measure_batch`` in this process, one core) in the same run, before and after the
+alone (``measure_batch`` in this process, one core, the mean over the base file's 1e4
+objects: :data:`REFERENCE_OBJECTS`) in the same run, before and after the
 pipeline (their mean is used; both are printed): objects/s,
 efficiency = rate / (2 x engine rate), and against two engine processes run at once
 (what two cores of this machine give together, which on a virtual machine can be less
@@ -253,11 +254,19 @@ def _throughput_child(n_links: int, work: str) -> dict:
             "flagged": result.summary["flag_counts"]["flagged"]}
 
 
-def engine_rate(path: str, n: int = 1000, batch: int = 500, repeats: int = 3,
+#: objects of the engine-alone reference: the whole base file, once, ~10 s per core. The
+#: best of short repeats is the machine's best moment, not its average over a run: on
+#: 2026-12-23 consecutive 1000-object blocks took 0.83-1.24 ms/object, and the best of 3
+#: such blocks put the engine 10-20% above the rate it kept for minutes
+REFERENCE_OBJECTS = 10_000
+
+
+def engine_rate(path: str, n: int = REFERENCE_OBJECTS, batch: int = 500, repeats: int = 1,
                 wait: bool = False) -> tuple:
-    """Objects/s of ``measure_batch`` in this process on one core (best of ``repeats``),
-    and its CPU milliseconds per object (best of ``repeats``); ``wait``: once the kernels
-    are loaded, print ``ready`` and wait for a line on stdin before timing."""
+    """Objects/s of ``measure_batch`` in this process on one core (best of ``repeats``;
+    with one repeat, the mean over ``n`` objects), and its CPU milliseconds per object
+    (best of ``repeats``); ``wait``: once the kernels are loaded, print ``ready`` and
+    wait for a line on stdin before timing."""
     from mcalflow.config import MetacalConfig
     from mcalflow.io import MEDSFile
     from mcalflow.measurement import measure_batch
@@ -283,7 +292,7 @@ def concurrent_engine_rate(path: str, procs: int = 2) -> float:
     on its own core: what the machine's cores give together (on a virtual machine two
     vCPUs need not run two processes at twice the speed of one)."""
     code = (f"import sys, json; sys.path.insert(0, {HERE!r}); import bench_scale as b; "
-            f"print(json.dumps(b.engine_rate({path!r}, n=2000, repeats=3, wait=True)))")
+            f"print(json.dumps(b.engine_rate({path!r}, wait=True)))")
     env = {**os.environ, "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1"}
     children = [subprocess.Popen([sys.executable, "-c", code], stdin=subprocess.PIPE,
                                  stdout=subprocess.PIPE, text=True, env=env)
