@@ -128,8 +128,10 @@ def _run(args: argparse.Namespace) -> int:
             path, source = next(iter(opened.sources.items()))
             warm_kernels(path, spec.config, source=source, quiet=args.no_progress)
         # the figure's modules now, on the core the worker server leaves idle while it
-        # loads the kernels, rather than beside the measuring workers
-        prefetch_figure_modules()
+        # loads the kernels, rather than beside the measuring workers (with --dashboard,
+        # Panel starts meanwhile: the run loads them as it measures, as before)
+        if not args.dashboard:
+            prefetch_figure_modules()
     except USER_ERRORS as err:
         hold.close()
         print(f"mcalflow run: error: {err}", file=sys.stderr)
