@@ -1,6 +1,6 @@
 """Fixed costs of a small run: where the README main job's run step spends its time.
 
-    python benchmarks/bench_startup.py [--sim sims/bdk] [--repeat 3]
+    python benchmarks/bench_startup.py [--sim sims/bdk] [--repeat 3] [--timeline 0.25]
 
 Runs, side by side in one session: ``mcalflow run SIM --paired`` end to end as a
 subprocess (wall time, warm numba cache), the same steps in this process with a time
@@ -10,6 +10,9 @@ close), and the engine alone
 (``measure_batch`` on one core) on the same objects. The ideal is the measuring time at
 the engine rate on the cluster's workers; the target is a run step within 2x of it.
 The simulation is made with the README's ``mcalflow sim`` command when absent.
+``--timeline SECONDS``: one more ``mcalflow run``, with the CPU of each of its processes
+(driver, workers' server, workers) sampled every 20 ms and printed per bin of SECONDS:
+which cores are busy with what, and when one is idle.
 """
 
 from __future__ import annotations
@@ -96,6 +99,57 @@ def phases(sim: str, out: str, workers: int) -> tuple[list[tuple[str, float]], i
     return out_marks, plan.n_objects
 
 
+def cpu_timeline(cmd: list[str], bin_seconds: float) -> tuple[list, list, float]:
+    """Run ``cmd``, sampling the CPU seconds of it and every descendant every 20 ms.
+
+    Returns ``(names, rows, wall)``: the processes' command lines (in the order they
+    appeared), per bin ``(start, [cores used by each process])``, and the wall time.
+    """
+    import psutil  # Dask's own dependency
+
+    t0 = time.perf_counter()
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    root = psutil.Process(proc.pid)
+    seen: dict[int, psutil.Process] = {}
+    names: dict[int, str] = {}
+    used: dict[int, dict[int, float]] = {}  # bin -> pid -> CPU seconds in it
+    last: dict[int, float] = {}
+    while proc.poll() is None:
+        b = int((time.perf_counter() - t0) / bin_seconds)
+        try:
+            family = [root, *root.children(recursive=True)]
+        except psutil.Error:
+            break
+        for p in family:
+            try:
+                if p.pid not in seen:
+                    seen[p.pid] = p
+                    names[p.pid] = " ".join(p.cmdline())
+                times = seen[p.pid].cpu_times()
+            except psutil.Error:
+                continue
+            now = times.user + times.system
+            used.setdefault(b, {})
+            used[b][p.pid] = used[b].get(p.pid, 0.0) + now - last.get(p.pid, 0.0)
+            last[p.pid] = now
+        time.sleep(0.02)
+    wall = time.perf_counter() - t0
+    pids = list(names)
+    rows = [(b * bin_seconds, [used.get(b, {}).get(pid, 0.0) / bin_seconds for pid in pids])
+            for b in range(int(wall / bin_seconds) + 1)]
+    return [names[pid] for pid in pids], rows, wall
+
+
+def print_timeline(names: list, rows: list, wall: float) -> None:
+    print("\nCPU of each process (cores), one `mcalflow run`:")
+    for i, name in enumerate(names):
+        print(f"  P{i}: {name[:100]}")
+    print("    s " + " ".join(f"{'P' + str(i):>5}" for i in range(len(names))) + "  total")
+    for start, cores in rows:
+        print(f"{start:5.2f} " + " ".join(f"{c:5.2f}" for c in cores) + f"  {sum(cores):5.2f}")
+    print(f"wall {wall:.2f} s")
+
+
 def engine_rate(sim: str, n: int = 500) -> float:
     """Objects/s of ``measure_batch`` on one core on the simulation's first objects."""
     from mcalflow.config import MetacalConfig
@@ -119,6 +173,8 @@ def main() -> None:
     p.add_argument("--sim", default="sims/bdk")
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--repeat", type=int, default=3)
+    p.add_argument("--timeline", type=float, default=None, metavar="SECONDS",
+                   help="also print each process's CPU over one run, in bins of SECONDS")
     args = p.parse_args()
     exe = os.path.join(os.path.dirname(sys.executable), "mcalflow")
     if not os.path.exists(os.path.join(args.sim, "sim.json")):
@@ -137,6 +193,11 @@ def main() -> None:
                 walls.append(time.perf_counter() - t)
                 with open(f"{work}/cli/summary.json") as f:
                     measuring.append(json.load(f)["seconds"])  # what the run prints
+        timeline = None
+        if args.timeline:
+            timeline = cpu_timeline([exe, "run", args.sim, "--paired", "--out",
+                                     f"{work}/timeline", "--workers", str(args.workers),
+                                     "--overwrite", "--no-progress"], args.timeline)
         marks, n = phases(args.sim, f"{work}/inproc", args.workers)
         rate = engine_rate(args.sim)
     finally:
@@ -153,6 +214,8 @@ def main() -> None:
           f"wall / measuring: {ratios} (target <= 2)")
     print(f"engine alone {rate:.0f} objects/s/core; {n} objects on {args.workers} workers "
           f"ideally {ideal:.2f} s; run step / ideal = {min(walls) / ideal:.2f}")
+    if timeline is not None:
+        print_timeline(*timeline)
 
 
 if __name__ == "__main__":
