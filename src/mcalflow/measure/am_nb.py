@@ -68,16 +68,20 @@ def _box_sums(image, weight, jac, rc, cc, Q00, Q01, Q11, r_lo, r_hi, c_lo, c_hi)
     ``exp(-chi2/2) = a(dr) B(dc) T(dr, dc)`` with ``a = exp(-Q00 dr^2 / 2)``,
     ``B = exp(-Q11 dc^2 / 2)`` and ``T = exp(-Q01 dr dc)``: ``a`` and ``B`` by
     multiplicative recurrences (their ratios are geometric), ``T`` updated per row by
-    ``exp(-Q01 dc)``; relative drift ~1e-14. The pixel loop is elementwise plus three
-    reductions (``k``, ``k dc``, ``k dc^2``; the moments follow because ``(u, v)`` are
-    linear in ``(dr, dc)``) and vectorises: reassociation only changes rounding.
+    ``exp(-Q01 dc)``; relative drift ~1e-14. The pixel loop only adds into per-column
+    accumulators (``k``, ``k dr``, ``k dr^2``), elementwise, so it vectorises; the six
+    sums follow from them once, because ``(u, v)`` are linear in ``(dr, dc)``. (Reducing
+    each row instead, as before, kept the loop scalar: 1.8x slower.)
     """
     n = c_hi - c_lo + 1
-    work = np.empty((4, n))  # one allocation per call
+    work = np.empty((7, n))  # one allocation per call
     B = work[0]
     T = work[1]
     V = work[2]
     D = work[3]
+    A0 = work[4]
+    A1 = work[5]
+    A2 = work[6]
     dc = c_lo - cc
     dr = r_lo - rc
     b = math.exp(-0.5 * Q11 * dc * dc)
@@ -92,6 +96,9 @@ def _box_sums(image, weight, jac, rc, cc, Q00, Q01, Q11, r_lo, r_hi, c_lo, c_hi)
         B[j] = b
         V[j] = v
         T[j] = t
+        A0[j] = 0.0
+        A1[j] = 0.0
+        A2[j] = 0.0
         b *= db
         db *= hb
         v *= dv
@@ -99,30 +106,36 @@ def _box_sums(image, weight, jac, rc, cc, Q00, Q01, Q11, r_lo, r_hi, c_lo, c_hi)
     a = math.exp(-0.5 * Q00 * dr * dr)
     da = math.exp(-0.5 * Q00 * (2.0 * dr + 1.0))
     ha = math.exp(-Q00)
-    j00, j01, j10, j11 = jac[0, 0], jac[0, 1], jac[1, 0], jac[1, 1]
-    S = Su = Sv = Suu = Suv = Svv = 0.0
     for r in range(r_lo, r_hi + 1):
         dr = r - rc
-        S0 = S1 = S2 = 0.0
+        dr2 = dr * dr
+        img = image[r, c_lo:c_hi + 1]
+        wt = weight[r, c_lo:c_hi + 1]
         for j in range(n):
-            c = c_lo + j
-            k = image[r, c] * (a * B[j] * T[j]) if weight[r, c] > 0.0 else 0.0
-            kd = k * D[j]
-            S0 += k
-            S1 += kd
-            S2 += kd * D[j]
+            x = img[j] * (a * B[j] * T[j])
+            k = x if wt[j] > 0.0 else 0.0
+            A0[j] += k
+            A1[j] += dr * k
+            A2[j] += dr2 * k
             T[j] *= V[j]
         a *= da
         da *= ha
-        au = j00 * dr
-        av = j10 * dr
-        S += S0
-        Su += au * S0 + j01 * S1
-        Sv += av * S0 + j11 * S1
-        Suu += au * au * S0 + 2.0 * au * j01 * S1 + j01 * j01 * S2
-        Suv += au * av * S0 + (au * j11 + j01 * av) * S1 + j01 * j11 * S2
-        Svv += av * av * S0 + 2.0 * av * j11 * S1 + j11 * j11 * S2
-    return S, Su, Sv, Suu, Suv, Svv
+    s0 = s1 = s2 = t0 = t1 = t2 = 0.0
+    for j in range(n):
+        s0 += A0[j]
+        s1 += A1[j]
+        s2 += A2[j]
+        t0 += A0[j] * D[j]
+        t1 += A1[j] * D[j]
+        t2 += A0[j] * D[j] * D[j]
+    # u = j00 dr + j01 dc, v = j10 dr + j11 dc
+    j00, j01, j10, j11 = jac[0, 0], jac[0, 1], jac[1, 0], jac[1, 1]
+    Su = j00 * s1 + j01 * t0
+    Sv = j10 * s1 + j11 * t0
+    Suu = j00 * j00 * s2 + 2.0 * j00 * j01 * t1 + j01 * j01 * t2
+    Suv = j00 * j10 * s2 + (j00 * j11 + j01 * j10) * t1 + j01 * j11 * t2
+    Svv = j10 * j10 * s2 + 2.0 * j10 * j11 * t1 + j11 * j11 * t2
+    return s0, Su, Sv, Suu, Suv, Svv
 
 
 @njit(cache=True, nogil=True)
