@@ -18,6 +18,7 @@ from numba import njit
 from mcalflow import flags as F
 from mcalflow.measure.model_nb import (
     CHI2_MAX,
+    MAX_BOX_CROSS,
     col_range,
     flux_s2n_one,
     pixel_metric,
@@ -30,9 +31,6 @@ from mcalflow.measure.result_nb import finalize, set_moments
 MIN_ONE_MINUS_E2 = 1e-10
 
 
-#: beyond this |cross term| of chi2 in the bounding box (a weight with axis ratio below
-#: ~0.15) the box recurrences could overflow: sum row by row over the ellipse instead
-MAX_BOX_CROSS = 300.0
 
 
 @njit(cache=True, nogil=True)

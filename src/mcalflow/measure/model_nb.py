@@ -13,9 +13,13 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 from numba import njit
 
 CHI2_MAX = 60.0
+#: beyond this |cross term| of chi2 in the bounding box (a weight with axis ratio below
+#: ~0.15) the box recurrences could overflow: sum row by row over the ellipse instead
+MAX_BOX_CROSS = 300.0
 
 
 @njit(cache=True, nogil=True)
@@ -80,6 +84,24 @@ def flux_s2n_one(image, weight, jac, row, col, Cuu, Cuv, Cvv):
         return math.nan, math.nan
     detj = abs(jac[0, 0] * jac[1, 1] - jac[0, 1] * jac[1, 0])
     norm = detj / (2.0 * math.pi * math.sqrt(Cuu * Cvv - Cuv * Cuv))
+    det = Q00 * Q11 - Q01 * Q01
+    rho = abs(Q01) / math.sqrt(Q00 * Q11)
+    if det > 0.0 and CHI2_MAX * rho / (1.0 - rho * rho) < MAX_BOX_CROSS:
+        s_im, s_mm = _flux_sums_box(image, weight, row, col, Q00, Q01, Q11)
+    else:
+        s_im, s_mm = _flux_sums_rows(image, weight, row, col, Q00, Q01, Q11)
+    s_im *= norm
+    s_mm *= norm * norm
+    if not s_mm > 0.0:
+        return math.nan, math.nan
+    return s_im / s_mm, s_im / math.sqrt(s_mm)
+
+
+@njit(cache=True, nogil=True)
+def _flux_sums_rows(image, weight, row, col, Q00, Q01, Q11):
+    """``sum(w I g)`` and ``sum(w g^2)`` with ``g = exp(-chi2 / 2)`` over the ellipse,
+    one exp per pixel (any shape)."""
+    ny, nx = image.shape
     s_im = 0.0
     s_mm = 0.0
     r_lo, r_hi = row_range(Q00, Q01, Q11, row, ny)
@@ -91,13 +113,78 @@ def flux_s2n_one(image, weight, jac, row, col, Cuu, Cuv, Cvv):
             if w <= 0.0:
                 continue
             dc = c - col
-            chi2 = Q00 * dr * dr + 2.0 * Q01 * dr * dc + Q11 * dc * dc
-            m1 = norm * math.exp(-0.5 * chi2)
-            s_im += w * image[r, c] * m1
-            s_mm += w * m1 * m1
-    if not s_mm > 0.0:
-        return math.nan, math.nan
-    return s_im / s_mm, s_im / math.sqrt(s_mm)
+            g = math.exp(-0.5 * (Q00 * dr * dr + 2.0 * Q01 * dr * dc + Q11 * dc * dc))
+            s_im += w * image[r, c] * g
+            s_mm += w * g * g
+    return s_im, s_mm
+
+
+@njit(cache=True, nogil=True, fastmath={"contract", "reassoc"})
+def _flux_sums_box(image, weight, row, col, Q00, Q01, Q11):
+    """:func:`_flux_sums_rows` over the same pixels (each row's chord of the ellipse)
+    without an exp per pixel: ``g = a(dr) B(dc) T(dr, dc)`` by multiplicative
+    recurrences across the ellipse's bounding box (relative drift ~1e-14), added into
+    per-column accumulators so that the pixel loop vectorises (4-6x faster than one
+    exp per pixel)."""
+    ny, nx = image.shape
+    r_lo, r_hi = row_range(Q00, Q01, Q11, row, ny)
+    det = Q00 * Q11 - Q01 * Q01
+    half = math.sqrt(CHI2_MAX * Q00 / det)
+    b_lo = int(max(math.ceil(col - half), 0.0))
+    b_hi = int(min(math.floor(col + half), nx - 1.0))
+    if r_hi < r_lo or b_hi < b_lo:
+        return 0.0, 0.0
+    n = b_hi - b_lo + 1
+    work = np.empty((5, n))  # one allocation per call
+    B = work[0]
+    T = work[1]
+    V = work[2]
+    AI = work[3]
+    AM = work[4]
+    dc = b_lo - col
+    dr = r_lo - row
+    b = math.exp(-0.5 * Q11 * dc * dc)
+    db = math.exp(-0.5 * Q11 * (2.0 * dc + 1.0))
+    hb = math.exp(-Q11)
+    v = math.exp(-Q01 * dc)
+    dv = math.exp(-Q01)
+    t = math.exp(-Q01 * dr * dc)
+    dt = math.exp(-Q01 * dr)
+    for j in range(n):
+        B[j] = b
+        V[j] = v
+        T[j] = t
+        AI[j] = 0.0
+        AM[j] = 0.0
+        b *= db
+        db *= hb
+        v *= dv
+        t *= dt
+    a = math.exp(-0.5 * Q00 * dr * dr)
+    da = math.exp(-0.5 * Q00 * (2.0 * dr + 1.0))
+    ha = math.exp(-Q00)
+    for r in range(r_lo, r_hi + 1):
+        c_lo, c_hi = col_range(Q00, Q01, Q11, r - row, col, nx)
+        lo = max(c_lo, b_lo) - b_lo
+        hi = min(c_hi, b_hi) - b_lo
+        img = image[r, b_lo:b_hi + 1]
+        wt = weight[r, b_lo:b_hi + 1]
+        for j in range(lo, hi + 1):
+            w = wt[j]
+            g = a * B[j] * T[j]
+            wg = w * g
+            AI[j] += (wg * img[j]) if w > 0.0 else 0.0
+            AM[j] += (wg * g) if w > 0.0 else 0.0
+        for j in range(n):
+            T[j] *= V[j]
+        a *= da
+        da *= ha
+    s_im = 0.0
+    s_mm = 0.0
+    for j in range(n):
+        s_im += AI[j]
+        s_mm += AM[j]
+    return s_im, s_mm
 
 
 @njit(cache=True, nogil=True)
