@@ -248,6 +248,35 @@ def test_s2n_equals_analytic_for_known_amplitude():
     assert s2n[0] == pytest.approx(expected, rel=1e-10)
 
 
+@pytest.mark.parametrize("jac, e1, e2", [(J_ROT, 0.3, -0.2), (J_PLAIN, 0.0, 0.956)])
+def test_flux_and_s2n_sums_equal_brute_force_over_the_ellipse(jac, e1, e2):
+    # both ways of summing: the box recurrences, and one exp per pixel for a weight so
+    # elongated (axis ratio 0.15 at 45 degrees to the pixels) that the box would overflow
+    from mcalflow.measure.model_nb import CHI2_MAX, MAX_BOX_CROSS, pixel_metric
+
+    shape, row, col = (45, 47), 21.7, 23.4
+    cov = cov_from(0.9, e1, e2)
+    rng = np.random.default_rng(3)
+    im = draw(shape, jac, row, col, cov, flux=30.0) + rng.normal(0, 0.01, shape)
+    w = rng.uniform(0.5, 2.0, shape)
+    w[rng.random(shape) < 0.1] = 0.0
+    w[20, 20] = 0.0
+    im[20, 20] = np.nan  # masked: must not reach the sums
+    q00, q01, q11, _ = pixel_metric(jac, cov[0, 0], cov[0, 1], cov[1, 1])
+    rho = abs(q01) / math.sqrt(q00 * q11)
+    assert (CHI2_MAX * rho / (1 - rho * rho) >= MAX_BOX_CROSS) == (e2 > 0.9)
+    m1 = draw(shape, jac, row, col, cov)
+    r, c = np.mgrid[: shape[0], : shape[1]].astype(float)
+    chi2 = q00 * (r - row) ** 2 + 2 * q01 * (r - row) * (c - col) + q11 * (c - col) ** 2
+    use = (chi2 < CHI2_MAX) & (w > 0)
+    s_im = np.sum((w * im * m1)[use])
+    s_mm = np.sum((w * m1 * m1)[use])
+    flux, s2n = model_flux_s2n(im[None], w[None], jac, [row], [col], [cov[1, 1]],
+                               [cov[0, 1]], [cov[0, 0]])  # Irr = Cvv, Irc, Icc = Cuu
+    assert flux[0] == pytest.approx(s_im / s_mm, rel=1e-12)
+    assert s2n[0] == pytest.approx(s_im / math.sqrt(s_mm), rel=1e-12)
+
+
 def test_render_gauss_matches_analytic():
     shape = (40, 44)
     cov = cov_from(0.6, -0.2, 0.3)
