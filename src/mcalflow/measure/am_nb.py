@@ -19,6 +19,7 @@ from mcalflow import flags as F
 from mcalflow.measure.model_nb import (
     CHI2_MAX,
     MAX_BOX_CROSS,
+    box_recurrences,
     col_range,
     flux_s2n_one,
     pixel_metric,
@@ -63,47 +64,23 @@ def _weighted_sums(image, weight, jac, rc, cc, Muu, Muv, Mvv):
 def _box_sums(image, weight, jac, rc, cc, Q00, Q01, Q11, r_lo, r_hi, c_lo, c_hi):
     """Weighted sums over a box, with no exp or sqrt per row or pixel.
 
-    ``exp(-chi2/2) = a(dr) B(dc) T(dr, dc)`` with ``a = exp(-Q00 dr^2 / 2)``,
-    ``B = exp(-Q11 dc^2 / 2)`` and ``T = exp(-Q01 dr dc)``: ``a`` and ``B`` by
-    multiplicative recurrences (their ratios are geometric), ``T`` updated per row by
-    ``exp(-Q01 dc)``; relative drift ~1e-14. The pixel loop only adds into per-column
-    accumulators (``k``, ``k dr``, ``k dr^2``), elementwise, so it vectorises; the six
-    sums follow from them once, because ``(u, v)`` are linear in ``(dr, dc)``. (Reducing
-    each row instead, as before, kept the loop scalar: 1.8x slower.)
+    ``exp(-chi2/2) = a(dr) B(dc) T(dr, dc)`` by the recurrences of
+    :func:`~mcalflow.measure.model_nb.box_recurrences`. The pixel loop only adds into
+    per-column accumulators (``k``, ``k dr``, ``k dr^2``), elementwise, so it
+    vectorises; the six sums follow from them once, because ``(u, v)`` are linear in
+    ``(dr, dc)``. (Reducing each row instead, as before, kept the loop scalar: 1.8x
+    slower.)
     """
     n = c_hi - c_lo + 1
     work = np.empty((7, n))  # one allocation per call
-    B = work[0]
-    T = work[1]
-    V = work[2]
-    D = work[3]
-    A0 = work[4]
-    A1 = work[5]
-    A2 = work[6]
+    B, T, V, D, A0, A1, A2 = work[0], work[1], work[2], work[3], work[4], work[5], work[6]
     dc = c_lo - cc
-    dr = r_lo - rc
-    b = math.exp(-0.5 * Q11 * dc * dc)
-    db = math.exp(-0.5 * Q11 * (2.0 * dc + 1.0))
-    hb = math.exp(-Q11)
-    v = math.exp(-Q01 * dc)
-    dv = math.exp(-Q01)
-    t = math.exp(-Q01 * dr * dc)
-    dt = math.exp(-Q01 * dr)
+    a, da, ha = box_recurrences(Q00, Q01, Q11, r_lo - rc, dc, B, T, V)
     for j in range(n):
         D[j] = dc + j
-        B[j] = b
-        V[j] = v
-        T[j] = t
         A0[j] = 0.0
         A1[j] = 0.0
         A2[j] = 0.0
-        b *= db
-        db *= hb
-        v *= dv
-        t *= dt
-    a = math.exp(-0.5 * Q00 * dr * dr)
-    da = math.exp(-0.5 * Q00 * (2.0 * dr + 1.0))
-    ha = math.exp(-Q00)
     for r in range(r_lo, r_hi + 1):
         dr = r - rc
         dr2 = dr * dr

@@ -70,6 +70,37 @@ def col_range(Q00, Q01, Q11, dr, cc, nx):
     return int(lo), int(hi)
 
 
+@njit(cache=True, nogil=True, inline="always")
+def box_recurrences(Q00, Q01, Q11, dr, dc, B, T, V):
+    """Start the exp-free evaluation of ``exp(-chi2 / 2) = a(dr) B(dc) T(dr, dc)`` over
+    a box whose first row and column are at offsets ``dr``, ``dc`` from the centre.
+
+    Fills, for the box's columns ``j``, ``B[j] = exp(-Q11 dc_j^2 / 2)``, ``T[j] =
+    exp(-Q01 dr dc_j)`` (the first row's) and ``V[j] = exp(-Q01 dc_j)`` (``T *= V``
+    moves T down one row), by multiplicative recurrences: their ratios are geometric,
+    so no exp per pixel (relative drift ~1e-14). Returns ``(a, da, ha)``: ``a =
+    exp(-Q00 dr^2 / 2)`` of the first row, and the recurrence ``a *= da; da *= ha`` for
+    the next.
+    """
+    b = math.exp(-0.5 * Q11 * dc * dc)
+    db = math.exp(-0.5 * Q11 * (2.0 * dc + 1.0))
+    hb = math.exp(-Q11)
+    v = math.exp(-Q01 * dc)
+    dv = math.exp(-Q01)
+    t = math.exp(-Q01 * dr * dc)
+    dt = math.exp(-Q01 * dr)
+    for j in range(len(B)):
+        B[j] = b
+        V[j] = v
+        T[j] = t
+        b *= db
+        db *= hb
+        v *= dv
+        t *= dt
+    return (math.exp(-0.5 * Q00 * dr * dr), math.exp(-0.5 * Q00 * (2.0 * dr + 1.0)),
+            math.exp(-Q00))
+
+
 @njit(cache=True, nogil=True)
 def flux_s2n_one(image, weight, jac, row, col, Cuu, Cuv, Cvv):
     """Linear least-squares amplitude and model S/N of one Gaussian model.
@@ -122,10 +153,8 @@ def _flux_sums_rows(image, weight, row, col, Q00, Q01, Q11):
 @njit(cache=True, nogil=True, fastmath={"contract", "reassoc"})
 def _flux_sums_box(image, weight, row, col, Q00, Q01, Q11):
     """:func:`_flux_sums_rows` over the same pixels (each row's chord of the ellipse)
-    without an exp per pixel: ``g = a(dr) B(dc) T(dr, dc)`` by multiplicative
-    recurrences across the ellipse's bounding box (relative drift ~1e-14), added into
-    per-column accumulators so that the pixel loop vectorises (4-6x faster than one
-    exp per pixel)."""
+    without an exp per pixel (:func:`box_recurrences` across the ellipse's bounding
+    box), added into per-column accumulators so that the pixel loop vectorises."""
     ny, nx = image.shape
     r_lo, r_hi = row_range(Q00, Q01, Q11, row, ny)
     det = Q00 * Q11 - Q01 * Q01
@@ -134,35 +163,10 @@ def _flux_sums_box(image, weight, row, col, Q00, Q01, Q11):
     b_hi = int(min(math.floor(col + half), nx - 1.0))
     if r_hi < r_lo or b_hi < b_lo:
         return 0.0, 0.0
-    n = b_hi - b_lo + 1
-    work = np.empty((5, n))  # one allocation per call
-    B = work[0]
-    T = work[1]
-    V = work[2]
-    AI = work[3]
-    AM = work[4]
-    dc = b_lo - col
-    dr = r_lo - row
-    b = math.exp(-0.5 * Q11 * dc * dc)
-    db = math.exp(-0.5 * Q11 * (2.0 * dc + 1.0))
-    hb = math.exp(-Q11)
-    v = math.exp(-Q01 * dc)
-    dv = math.exp(-Q01)
-    t = math.exp(-Q01 * dr * dc)
-    dt = math.exp(-Q01 * dr)
-    for j in range(n):
-        B[j] = b
-        V[j] = v
-        T[j] = t
-        AI[j] = 0.0
-        AM[j] = 0.0
-        b *= db
-        db *= hb
-        v *= dv
-        t *= dt
-    a = math.exp(-0.5 * Q00 * dr * dr)
-    da = math.exp(-0.5 * Q00 * (2.0 * dr + 1.0))
-    ha = math.exp(-Q00)
+    work = np.zeros((5, b_hi - b_lo + 1))  # one allocation per call
+    B, T, V, AI, AM = work[0], work[1], work[2], work[3], work[4]
+    a, da, ha = box_recurrences(Q00, Q01, Q11, r_lo - row, b_lo - col, B, T, V)
+    n = len(B)
     for r in range(r_lo, r_hi + 1):
         c_lo, c_hi = col_range(Q00, Q01, Q11, r - row, col, nx)
         lo = max(c_lo, b_lo) - b_lo
