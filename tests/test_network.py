@@ -8,6 +8,8 @@ import ipaddress
 import operator
 import os
 import socket
+import subprocess
+import sys
 import time
 from urllib.parse import urlparse
 
@@ -155,6 +157,44 @@ def test_dashboard_address_chooses_another_interface_with_a_warning(capsys):
     warnings = [line for line in capsys.readouterr().err.splitlines() if "warning" in line]
     assert len(warnings) == 1
     assert "0.0.0.0:0" in warnings[0] and "without authentication" in warnings[0]
+
+
+_LAZY_DASHBOARD = """
+import sys, urllib.error, urllib.request
+from mcalflow.pipeline.cluster import dask_client
+from mcalflow.pipeline.dask_dashboard import DASHBOARD_MODULE
+
+def get(url):
+    try:
+        with urllib.request.urlopen(url, timeout=60) as r:
+            return r.status, r.url, r.read().decode()
+    except urllib.error.HTTPError as err:
+        return err.code, url, ""
+
+if __name__ == "__main__":
+    with dask_client(workers=1, quiet=True) as client:
+        link = client.dashboard_link
+        print("started", DASHBOARD_MODULE in sys.modules, "bokeh" in sys.modules)
+        print("health", get(link.replace("/status", "/health"))[0])
+        print("still", DASHBOARD_MODULE in sys.modules)
+        status, url, body = get(link)
+        print("status", status, url == link, "bokeh" in body.lower(), "Task Stream" in body)
+        status, url, _ = get(link.replace("/status", "/"))
+        print("root", status, url == link)
+        print("unknown", get(link.replace("/status", "/no-such-page"))[0])
+        print("loaded", DASHBOARD_MODULE in sys.modules)
+"""
+
+
+def test_dask_dashboard_loads_on_the_first_page_viewed(tmp_path):
+    """The LocalCluster starts without Bokeh (0.85 s of the driver's CPU); the first page
+    request loads Dask's dashboard and gets it, at the address printed."""
+    script = tmp_path / "lazy.py"
+    script.write_text(_LAZY_DASHBOARD)
+    out = subprocess.run([sys.executable, str(script)], capture_output=True, text=True,
+                         timeout=300, check=True).stdout.splitlines()
+    assert out == ["started False False", "health 200", "still False",
+                   "status 200 True True True", "root 200 True", "unknown 404", "loaded True"]
 
 
 @pytest.mark.parametrize("address", ["127.0.0.1:0", "localhost:8787", "[::1]:8787",

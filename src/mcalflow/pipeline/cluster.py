@@ -361,7 +361,9 @@ def dask_client(
         Address of an existing scheduler (``tcp://host:port`` or ``tls://host:port``).
     dashboard_address : str
         Dashboard of the LocalCluster, ``HOST:PORT`` (port 0 picks a free one); a host
-        other than loopback prints a warning to stderr. Ignored with ``scheduler``.
+        other than loopback prints a warning to stderr. Ignored with ``scheduler``. Its
+        Bokeh pages load on the first page viewed
+        (:mod:`mcalflow.pipeline.dask_dashboard`).
     quiet : bool
         Do not print the dashboard line.
     security : distributed.Security, optional
@@ -388,6 +390,8 @@ def dask_client(
     """
     import dask
     from distributed import Client, LocalCluster, Security
+
+    from mcalflow.pipeline.dask_dashboard import load_on_first_view
 
     if jobqueue is not None:
         from mcalflow.pipeline.jobqueue import start_cluster  # jobqueue imports this module
@@ -425,7 +429,9 @@ def dask_client(
             # loopback; the dashboard has its own address
             cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
                                    host=LOOPBACK_HOST, dashboard_address=dashboard_address,
-                                   preload=[WORKER_PRELOAD])
+                                   preload=[WORKER_PRELOAD],
+                                   scheduler_kwargs={"dashboard": False})
+        load_on_first_view(cluster.scheduler)  # Bokeh's 0.85 s only for a page viewed
         client = Client(cluster)
     try:
         if not quiet:

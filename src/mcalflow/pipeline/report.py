@@ -76,8 +76,8 @@ def prefetch_figure_modules() -> threading.Thread:
     calls return the same thread (``mcalflow run`` starts it while the workers' server
     finishes loading, before the workers measure; :func:`~mcalflow.pipeline.run.run_survey`
     calls it again). matplotlib shares no module with what a run imports meanwhile
-    (Dask's dashboard, Bokeh: the stdlib's ``shlex`` only), so the thread does not race
-    the caller's imports.
+    (Dask's dashboard and Bokeh, on a first view of it: the stdlib's ``shlex`` only), so
+    the thread does not race the caller's imports.
 
     Returns
     -------
