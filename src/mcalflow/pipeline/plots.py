@@ -13,6 +13,7 @@ import textwrap
 
 import numpy as np
 from matplotlib.figure import Figure
+from matplotlib.ticker import LogLocator, NullFormatter, StrMethodFormatter
 
 from mcalflow.stats.bias import paired_mc
 from mcalflow.stats.report import RunReport
@@ -47,6 +48,12 @@ def plot_run(out: str, sums: ShearSums, report: RunReport, shear=None) -> str:
     if counts.any():
         axes[0].stairs(counts, edges, lw=1.5)
         axes[0].set_xscale("log")
+        # plain labels (10, 100, ...) and unlabelled minor ticks at 2 and 5: the log
+        # axis's default 10^k labels go through mathtext's parser (0.15 s on a process's
+        # first figure) and its 8 minor ticks per decade through 0.1 s more of tick set-up
+        axes[0].xaxis.set_major_formatter(StrMethodFormatter("{x:g}"))
+        axes[0].xaxis.set_minor_locator(LogLocator(subs=(2.0, 5.0)))
+        axes[0].xaxis.set_minor_formatter(NullFormatter())
         used = np.flatnonzero(counts)  # the fixed bins span 0.1-1e4: show the occupied ones
         axes[0].set_xlim(edges[used[0]], edges[used[-1] + 1])
     total = int(report.dataset["nobj"])
