@@ -143,3 +143,10 @@ class DashboardError(McalflowError, RuntimeError):
 
 class SharedDataMissing(InputNotFoundError):
     """A shared data file is absent; the message says where it was looked for."""
+
+
+#: one error line, exit code 2, no traceback, in every command: what a user can cause
+#: (bad inputs, options, cuts, run directories: :class:`McalflowError`) and what the
+#: system refuses (OSError: permissions, a full disk). Anything else is a bug and shows
+#: its traceback.
+USER_ERRORS = (McalflowError, OSError)

@@ -12,8 +12,7 @@ import argparse
 import os
 import sys
 
-from mcalflow.errors import InputNotFoundError, McalflowValueError
-from mcalflow.pipeline.cli import USER_ERRORS
+from mcalflow.errors import USER_ERRORS, InputNotFoundError, McalflowValueError
 from mcalflow.pipeline.cluster import add_cluster_arguments, cluster_options
 
 #: port of `mcalflow dashboard` (Bokeh's usual one); `run --dashboard` picks a free one

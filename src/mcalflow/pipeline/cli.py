@@ -13,7 +13,7 @@ import contextlib
 import sys
 import time
 
-from mcalflow.errors import McalflowError, McalflowValueError
+from mcalflow.errors import USER_ERRORS, McalflowValueError
 from mcalflow.pipeline.cluster import (
     StartingClient,
     add_cluster_arguments,
@@ -24,12 +24,6 @@ from mcalflow.pipeline.cluster import (
 )
 from mcalflow.pipeline.lock import run_lock
 from mcalflow.registry import ENGINES
-
-#: one error line, exit code 2, no traceback: what a user can cause (bad inputs, options,
-#: cuts, run directories: :class:`~mcalflow.errors.McalflowError`) and what the system
-#: refuses (OSError: permissions, a full disk). Anything else is a bug and shows its
-#: traceback.
-USER_ERRORS = (McalflowError, OSError)
 
 
 def register(sub) -> None:
@@ -145,7 +139,7 @@ def _run(args: argparse.Namespace) -> int:
             # layouts are checked on the workers; run-directory errors before any work
             plan = plan_run(spec, client=client, opened=opened)
             if args.dashboard:  # beside the Dask dashboard; stops with the run
-                # here, not at the top: dashboard.cli imports USER_ERRORS from this module
+                # here, not at the top: Panel only with --dashboard
                 from mcalflow.dashboard.cli import serve_run
 
                 hold.callback(serve_run(spec.out, client, args.dashboard_port).stop)

@@ -28,7 +28,7 @@ import contextlib
 import sys
 from typing import TYPE_CHECKING
 
-from mcalflow.pipeline.cli import USER_ERRORS
+from mcalflow.errors import USER_ERRORS
 from mcalflow.pipeline.cluster import (
     StartingClient,
     add_cluster_arguments,

@@ -13,8 +13,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from mcalflow.errors import ClusterConfigError
-from mcalflow.pipeline.cli import USER_ERRORS
+from mcalflow.errors import USER_ERRORS, ClusterConfigError
 from mcalflow.pipeline.cluster import add_cluster_arguments, cluster_options, dask_client
 from mcalflow.sims.config import DEFAULT_FLUX_SCALE, DEFAULT_NOISE_SIGMA, SimConfig
 
