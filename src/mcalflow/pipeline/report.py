@@ -70,14 +70,15 @@ _prefetch_lock = threading.Lock()
 
 
 def prefetch_figure_modules() -> threading.Thread:
-    """Import the figure's modules (matplotlib, ~0.45 s) and draw a first, tiny figure
-    (fonts, text layout: 0.1 s more on a first draw) in a daemon thread, for a driver
-    that waits meanwhile; join it before :func:`write_outputs`. Once per process: later
+    """Import the outputs' modules (matplotlib, ~0.45 s; h5netcdf and h5py, sums.nc's
+    writer, 0.05 s) and draw a first, tiny figure (fonts, text layout: 0.1 s more on a
+    first draw) in a daemon thread, for a driver that waits meanwhile; join it before
+    :func:`write_outputs`. Once per process: later
     calls return the same thread (``mcalflow run`` starts it while the workers' server
     finishes loading, before the workers measure; :func:`~mcalflow.pipeline.run.run_survey`
-    calls it again). matplotlib shares no module with what a run imports meanwhile
-    (Dask's dashboard and Bokeh, on a first view of it: the stdlib's ``shlex`` only), so
-    the thread does not race the caller's imports.
+    calls it again). These share no module with what a run imports meanwhile (Dask's
+    dashboard and Bokeh, on a first view of it: the stdlib's ``shlex`` only), so the
+    thread does not race the caller's imports.
 
     Returns
     -------
@@ -86,6 +87,7 @@ def prefetch_figure_modules() -> threading.Thread:
     global _prefetch
 
     def load() -> None:
+        import h5netcdf  # noqa: F401 - sums.nc's writer (ShearSums.to_netcdf)
         from matplotlib.backends.backend_agg import FigureCanvasAgg
         from matplotlib.figure import Figure
 
