@@ -7,6 +7,7 @@ import pytest
 
 from mcalflow.config import MetacalConfig
 from mcalflow.metacal import get_metacal
+from mcalflow.metacal.fixnoise import fixnoise_fields, object_rng
 from mcalflow.testing import noise_batch
 
 SIGMA = 0.3
@@ -49,6 +50,28 @@ def test_noise_independent_of_batching():
     whole = get_metacal(batch, MetacalConfig(seed=2)).images
     part = get_metacal(batch.subset(slice(3, 6)), MetacalConfig(seed=2)).images
     assert np.array_equal(whole[:, 3:6], part)
+
+
+def test_field_is_each_objects_own_draw_times_its_sigma_map():
+    """Object by object, the field is ``(seed, id)``'s normals times 1/sqrt(w) (the
+    median positive weight where w <= 0), in any batch: with all weights positive and
+    with some masked."""
+    rng = np.random.default_rng(4)
+    weight = rng.uniform(1e3, 1e4, (5, 9, 7))
+    ids = np.array([3, 17, 2, 40, 8])
+    masked = weight.copy()
+    masked[1, 2:5, 3] = 0.0
+    masked[3] = 0.0  # no good pixel: no noise
+    for w in (weight, masked):
+        field = fixnoise_fields(w, ids, 9)
+        for i, object_id in enumerate(ids):
+            good = w[i] > 0
+            fill = np.median(w[i][good]) if good.any() else np.inf
+            sigma = 1.0 / np.sqrt(np.where(good, w[i], fill))
+            normals = object_rng(9, object_id).standard_normal(w.shape[1:])
+            np.testing.assert_array_equal(field[i], normals * sigma)
+            np.testing.assert_array_equal(fixnoise_fields(w[i:i + 1], ids[i:i + 1], 9)[0],
+                                          field[i])
 
 
 @pytest.mark.parametrize("engine,rtol", [("galsim", 1e-12), ("fourier", 1e-5)])

@@ -50,9 +50,15 @@ def fixnoise_fields(
     if noise is not None:
         return np.asarray(noise, dtype=np.float64)
     out = np.empty(weight.shape, dtype=np.float64)
-    for i, object_id in enumerate(ids):
-        sigma = noise_sigma_map(weight[i])
-        out[i] = object_rng(seed, object_id).standard_normal(weight.shape[1:]) * sigma
+    for i, object_id in enumerate(ids):  # each object's own stream, written in place
+        object_rng(seed, object_id).standard_normal(weight.shape[1:], out=out[i])
+    # the sigma maps of the whole batch at once (the same products as object by object)
+    good = weight > 0
+    if good.all():
+        out *= 1.0 / np.sqrt(weight)
+        return out
+    for i in range(len(out)):
+        out[i] *= noise_sigma_map(weight[i])
     return out
 
 
