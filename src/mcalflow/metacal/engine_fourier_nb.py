@@ -201,7 +201,7 @@ def _row_weights(m0, m1, ky, h, dk_out, inv_d, coeffs, off, i0, frac, wt):
         t = (m0 * (ix * dk_out) + m1 * ky) * inv_d
         j = np.ceil(t - 0.5 * w)
         frac[ix] = t - j - 0.5 * w + 0.5
-        i0[ix] = int(j) + off
+        i0[ix] = np.int32(j) + off  # int32: AVX2 converts 4 at once (int64: one by one)
     _horner_rows(frac, 0, h, coeffs, wt)
 
 
@@ -553,8 +553,8 @@ def metacal_spectra(grids, sets, geometry, drawing, out, bad):
     tab_y0 = np.empty((nsets, 2 * hmax + 1), np.int64)
     xrows = np.empty((ey_n, hmax + 1, NLANE), np.float32)
     # other sets: weights per point, in row tables
-    rx0 = np.empty((nsets, 2 * hmax + 1, hmax + 1), np.int64)
-    ry0 = np.empty((nsets, 2 * hmax + 1, hmax + 1), np.int64)
+    rx0 = np.empty((nsets, 2 * hmax + 1, hmax + 1), np.int32)  # int32: see _row_weights
+    ry0 = np.empty((nsets, 2 * hmax + 1, hmax + 1), np.int32)
     rfrac = np.empty(hmax + 1)
     rwx = np.empty((nsets, 2 * hmax + 1, w, hmax + 1), np.float32)
     rwy = np.empty((nsets, 2 * hmax + 1, w, hmax + 1), np.float32)
@@ -623,10 +623,10 @@ def metacal_spectra(grids, sets, geometry, drawing, out, bad):
             for iy in range(hmax - h, hmax + h + 1):
                 if new_weights:
                     ky = (iy - hmax) * dk_out
-                    _row_weights(ma, mb, ky, h, dk_out, inv_d, coeffs, ox, rx0[s, iy],
-                                 rfrac, rwx[s, iy])
-                    _row_weights(mc, md, ky, h, dk_out, inv_d, coeffs, oy, ry0[s, iy],
-                                 rfrac, rwy[s, iy])
+                    _row_weights(ma, mb, ky, h, dk_out, inv_d, coeffs, np.int32(ox),
+                                 rx0[s, iy], rfrac, rwx[s, iy])
+                    _row_weights(mc, md, ky, h, dk_out, inv_d, coeffs, np.int32(oy),
+                                 ry0[s, iy], rfrac, rwy[s, iy])
                 # only the points inside the maxk are read, unless the lattice noise
                 # path reads this set at rotated points
                 lo, hi = (0, h) if fused[i] else (rlo[s, iy], rhi[s, iy])
@@ -901,27 +901,37 @@ def _line_weights(start, step, n, coeffs, first, wts):
 @nb.njit(cache=True, inline="always")
 def _pass_rows(src, first, wts, dst):
     """``dst[r, :] = sum_t wts[t, r] src[first[r] + t, :]``: rows from rows, one
-    weight set per output row (float32, re and im interleaved; contiguous axpys)."""
+    weight set per output row (float32, re and im interleaved; vectorised along the row).
+
+    The taps are summed in a register in tap order (each output value is stored once
+    instead of read and written back per tap: the same sums, ~2x faster)."""
     n = dst.shape[1]
     for r in range(dst.shape[0]):
-        for t in range(KERNEL_WIDTH):
-            wt = wts[t, r]
-            row = np.uint64(first[r] + t)
-            for j in range(n):
-                dst[r, j] += wt * src[row, np.uint64(j)]
+        r0 = np.uint64(first[r])
+        ur = np.uint64(r)
+        for j in range(n):
+            uj = np.uint64(j)
+            acc = np.float32(0.0)
+            for t in range(KERNEL_WIDTH):
+                acc += wts[t, r] * src[r0 + np.uint64(t), uj]
+            dst[ur, uj] = acc
 
 
 @nb.njit(cache=True, inline="always")
 def _pass_shift(src, off, wts, dst):
     """``dst[r, c] = sum_t wts[t, r] src[r, c + off[r] + t]``: every row shifted by its
-    own ``off[r]`` nodes and interpolated with its own weights (float32 re/im pairs)."""
+    own ``off[r]`` nodes and interpolated with its own weights (float32 re/im pairs;
+    summed in a register in tap order, as :func:`_pass_rows`)."""
     n = dst.shape[1]
     for r in range(dst.shape[0]):
-        for t in range(KERNEL_WIDTH):
-            wt = wts[t, r]
-            s0 = np.uint64(2 * (off[r] + t))
-            for j in range(n):
-                dst[r, j] += wt * src[r, s0 + np.uint64(j)]
+        s0 = np.uint64(2 * off[r])
+        ur = np.uint64(r)
+        for j in range(n):
+            p = s0 + np.uint64(j)
+            acc = np.float32(0.0)
+            for t in range(KERNEL_WIDTH):
+                acc += wts[t, r] * src[ur, p + np.uint64(2 * t)]
+            dst[ur, np.uint64(j)] = acc
 
 
 @nb.njit(cache=True)
@@ -1063,14 +1073,14 @@ def _rotated_psf_lanes(h0, factors, oy, ox, coeffs, grid):
             src = h0[npad - t]
             for r in range(nr0):
                 h0t[c, r] = src[rmir[r]].conjugate()
-    h1t = np.zeros((nc0, nr), np.complex64)
+    h1t = np.empty((nc0, nr), np.complex64)
     _pass_shift(h0t.view(np.float32), o1, w1, h1t.view(np.float32))
-    h1pt = np.zeros((nc1, nr), np.complex64)
+    h1pt = np.empty((nc1, nr), np.complex64)
     _pass_rows(h1t.view(np.float32), i3, w3, h1pt.view(np.float32))
     h1p = _transpose(h1pt)
-    h2 = np.zeros((nr, nx4), np.complex64)
+    h2 = np.empty((nr, nx4), np.complex64)
     _pass_shift(h1p.view(np.float32), o2, w2, h2.view(np.float32))
-    ev = np.zeros((ny4, nx4), np.complex64)
+    ev = np.empty((ny4, nx4), np.complex64)
     _pass_rows(h2.view(np.float32), i4, w4, ev.view(np.float32))
     for ey in range(ey_n):
         for ex in range(ex_n):
