@@ -1098,31 +1098,45 @@ def _extend(img, noise, psf, has_noise, npad, oy, ox, wrap, span, out):
     is ``v mod npad``.
     """
     nh = npad // 2
+    ex_n = out.shape[1]
     for ey in range(out.shape[0]):
-        my = ey - oy
-        for ex in range(out.shape[1]):
-            mx = ex - ox
-            tx = wrap[np.uint64(mx + span)]
-            ty = wrap[np.uint64(my + span)]
+        uey = np.uint64(ey)
+        ty = wrap[np.uint64(ey - oy + span)]
+        uty = np.uint64(ty)
+        utm = np.uint64(wrap[np.uint64(span - ty)])  # the mirrored row
+        # the row in runs of one source direction (no branch per node): columns with
+        # tx <= nh read the half plane directly, the others its Hermitian mirror
+        ex = 0
+        while ex < ex_n:
+            tx = wrap[np.uint64(ex - ox + span)]
             if tx <= nh:
-                uy = np.uint64(ty)
-                ux = np.uint64(tx)
-                zi = img[uy, ux]
-                zn = noise[uy, ux]
-                zp = psf[uy, ux]
+                run = min(ex_n - ex, nh - tx + 1)
+                for k in range(run):
+                    ue = np.uint64(ex + k)
+                    ux = np.uint64(tx + k)
+                    _put_node(out, uey, ue, img[uty, ux], noise[uty, ux], psf[uty, ux],
+                              has_noise)
             else:
-                uy = np.uint64(wrap[np.uint64(span - ty)])
-                ux = np.uint64(npad - tx)
-                zi = img[uy, ux].conjugate()
-                zn = noise[uy, ux].conjugate()
-                zp = psf[uy, ux].conjugate()
-            out[ey, ex, 0] = zi.real
-            out[ey, ex, 1] = zi.imag
-            if has_noise:
-                out[ey, ex, 2] = zn.real
-                out[ey, ex, 3] = zn.imag
-            else:
-                out[ey, ex, 2] = 0.0
-                out[ey, ex, 3] = 0.0
-            out[ey, ex, 4] = zp.real
-            out[ey, ex, 5] = zp.imag
+                run = min(ex_n - ex, npad - tx)
+                for k in range(run):
+                    ue = np.uint64(ex + k)
+                    ux = np.uint64(npad - tx - k)
+                    _put_node(out, uey, ue, img[utm, ux].conjugate(),
+                              noise[utm, ux].conjugate(), psf[utm, ux].conjugate(), has_noise)
+            ex += run
+
+
+@nb.njit(cache=True, inline="always")
+def _put_node(out, uey, uex, zi, zn, zp, has_noise):
+    """Node ``(uey, uex)`` of an extended grid: image, noise (zero unless ``has_noise``)
+    and PSF values, re and im interleaved (lanes 0-5)."""
+    out[uey, uex, np.uint64(0)] = zi.real
+    out[uey, uex, np.uint64(1)] = zi.imag
+    if has_noise:
+        out[uey, uex, np.uint64(2)] = zn.real
+        out[uey, uex, np.uint64(3)] = zn.imag
+    else:
+        out[uey, uex, np.uint64(2)] = 0.0
+        out[uey, uex, np.uint64(3)] = 0.0
+    out[uey, uex, np.uint64(4)] = zp.real
+    out[uey, uex, np.uint64(5)] = zp.imag
