@@ -904,7 +904,7 @@ def _pass_rows(src, first, wts, dst):
     weight set per output row (float32, re and im interleaved; vectorised along the row).
 
     The taps are summed in a register in tap order (each output value is stored once
-    instead of read and written back per tap: the same sums, ~2x faster)."""
+    instead of read and written back per tap: the same sums, 1.4-2.2x faster alone)."""
     n = dst.shape[1]
     for r in range(dst.shape[0]):
         r0 = np.uint64(first[r])
