@@ -222,6 +222,33 @@ def test_lattice_shortcut_only_for_signed_permutations():
     assert np.all(mcal.flags == 0) and np.isfinite(mcal.images).all()
 
 
+@pytest.mark.parametrize("npad, oy, ox", [(12, 20, 3), (12, 20, 15), (13, 4, 9)])
+@pytest.mark.parametrize("has_noise", [True, False])
+def test_extended_grid_is_the_full_periodic_plane(npad, oy, ox, has_noise):
+    """``_extend``: node (ey, ex) of an object's extended grid holds the full k plane of
+    each channel (image, noise, PSF) at ``m = (ex - ox, ey - oy)`` modulo the period, made
+    from the rfft2 half planes (the other half by Hermitian symmetry), also when the grid
+    spans more than one period; the noise lanes are zero without a noise field."""
+    from mcalflow.metacal import engine_fourier_nb as enb
+
+    rng = np.random.default_rng(7)
+    planes = rng.normal(size=(3, npad, npad))
+    halves = np.fft.rfft2(planes).astype(np.complex64)
+    full = np.fft.fft2(planes)
+    span = 2 * (oy + ox) + 2
+    wrap = np.arange(-span, span + 1) % npad
+    grid = np.full((2 * oy + 1, ox + oy + 1, enb.NLANE), np.nan, np.float32)
+    enb._extend(halves[0], halves[1], halves[2], has_noise, npad, oy, ox, wrap, span, grid)
+    ey, ex = np.meshgrid(np.arange(grid.shape[0]), np.arange(grid.shape[1]), indexing="ij")
+    want = full[:, (ey - oy) % npad, (ex - ox) % npad]
+    if not has_noise:
+        want[1] = 0.0
+    got = grid[..., 0:6:2] + 1j * grid[..., 1:6:2].astype(np.complex128)
+    np.testing.assert_allclose(np.moveaxis(got, -1, 0), want, rtol=0,
+                               atol=1e-5 * np.abs(full).max())
+    assert np.isnan(grid[..., 6:]).all()  # lanes 6, 7 are the rotated PSF's: untouched
+
+
 @pytest.mark.parametrize("angle, g, shape", [
     (30.0, (0.02, 0.0), (25, 25)),     # the lattice part P is the identity or R90 ...
     (100.0, (-0.03, 0.01), (24, 24)),  # ... or any other: every quadrant, even stamps,
