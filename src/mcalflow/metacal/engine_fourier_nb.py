@@ -130,10 +130,11 @@ def _gather8(g, rs, y0, x0, wxt, wyt, ix, out):
     """``out[:] = sum_{r,c} wy[r] wx[c] g[y0 + r, x0 + c, 0:8]``: a node's 8 lanes.
 
     ``g`` is one float32 grid flattened (re, im of each channel adjacent; ``rs`` floats
-    per grid row, uint64) and the weights of point ``ix`` are ``wxt[tap, ix]``,
+    per grid row, uint64) and the weights of point ``ix`` (uint64) are ``wxt[tap, ix]``,
     ``wyt[tap, ix]`` (row tables). Eight scalar accumulators, summed in source order
-    (SLP makes them one vector). Flat unsigned offsets: see *Indices* in the module
-    docstring.
+    (SLP makes them one vector). Flat unsigned offsets and indices: see *Indices* in the
+    module docstring (a signed ``ix`` from a row's run-time start costs a wraparound
+    select per weight read: the gathers were 6% slower).
     """
     w = KERNEL_WIDTH
     a0 = a1 = a2 = a3 = a4 = a5 = a6 = a7 = np.float32(0.0)
@@ -142,7 +143,7 @@ def _gather8(g, rs, y0, x0, wxt, wyt, ix, out):
         s0 = s1 = s2 = s3 = s4 = s5 = s6 = s7 = np.float32(0.0)
         b = base0 + np.uint64(r) * rs
         for c in range(w):
-            wc = wxt[c, ix]
+            wc = wxt[np.uint64(c), ix]
             p = b + np.uint64(NLANE * c)
             s0 += wc * g[p]
             s1 += wc * g[p + np.uint64(1)]
@@ -152,7 +153,7 @@ def _gather8(g, rs, y0, x0, wxt, wyt, ix, out):
             s5 += wc * g[p + np.uint64(5)]
             s6 += wc * g[p + np.uint64(6)]
             s7 += wc * g[p + np.uint64(7)]
-        wr = wyt[r, ix]
+        wr = wyt[np.uint64(r), ix]
         a0 += wr * s0
         a1 += wr * s1
         a2 += wr * s2
@@ -181,28 +182,32 @@ def _horner_rows(frac, lo, hi, coeffs, wt):
     """
     for tap in range(KERNEL_WIDTH):
         for ix in range(lo, hi + 1):
-            x = frac[ix]
+            u = np.uint64(ix)  # unsigned: see *Indices* (a signed ix from a run-time lo
+            x = frac[u]  # keeps the loop scalar, 2.4x slower)
             acc = coeffs[0, tap]
             for d in range(1, POLY_TERMS):
                 acc = acc * x + coeffs[d, tap]
-            wt[tap, ix] = acc
+            wt[np.uint64(tap), u] = acc
 
 
 @nb.njit(cache=True, inline="always")
-def _row_weights(m0, m1, ky, h, dk_out, inv_d, coeffs, off, i0, frac, wt):
+def _row_weights(m0, m1, ky, lo, hi, dk_out, inv_d, coeffs, off, i0, frac, wt):
     """Kernel weights along one output row for the coordinate ``q = m0 kx + m1 ky``.
 
     ``i0[ix]`` is the first grid node (plus ``off``) and ``wt[tap, ix]`` the weight of
-    node ``i0 + tap`` at ``kx = ix dk_out``: the polynomials of :func:`_weights`,
-    evaluated in double with the row's points innermost so that they vectorise.
+    node ``i0 + tap`` at ``kx = ix dk_out``, for ``lo <= ix <= hi``: the polynomials of
+    :func:`_weights`, evaluated in double with the row's points innermost so that they
+    vectorise.
     """
     w = KERNEL_WIDTH
-    for ix in range(h + 1):
-        t = (m0 * (ix * dk_out) + m1 * ky) * inv_d
+    for ix in range(lo, hi + 1):
+        u = np.uint64(ix)
+        # int32 both ways: AVX2 converts four at once (int64 one by one), same values
+        t = (m0 * (np.int32(ix) * dk_out) + m1 * ky) * inv_d
         j = np.ceil(t - 0.5 * w)
-        frac[ix] = t - j - 0.5 * w + 0.5
-        i0[ix] = np.int32(j) + off  # int32: AVX2 converts 4 at once (int64: one by one)
-    _horner_rows(frac, 0, h, coeffs, wt)
+        frac[u] = t - j - 0.5 * w + 0.5
+        i0[u] = np.int32(j) + off
+    _horner_rows(frac, lo, hi, coeffs, wt)
 
 
 @nb.njit(cache=True, inline="always")
@@ -245,7 +250,7 @@ def _uhat_ratio_row(mt, rot_t, ky, lo, hi, dk_out, table, dk, out, jtab, ftab, v
     lim = table.shape[0] - 1
     for ix in range(lo, hi + 1):
         ui = np.uint64(ix)
-        kx = ix * dk_out
+        kx = np.int32(ix) * dk_out  # int32: converted four at once, same value
         qx = mt[0, 0] * kx + mt[0, 1] * ky
         qy = mt[1, 0] * kx + mt[1, 1] * ky
         px = rot_t[0, 0] * qx + rot_t[0, 1] * qy
@@ -586,6 +591,10 @@ def metacal_spectra(grids, sets, geometry, drawing, out, bad):
             _psf_plane(grid, pgrid)
         h = half[i]
         new_weights = i == 0 or not same_geometry[i]
+        # the per-point weights are needed inside the PSF maxk circle only (75% of the
+        # points), but on whole rows when the lattice noise path reads rotated points or
+        # the next object reuses them (its PSF, hence its circle, may differ)
+        whole_rows = fused[i] or (i + 1 < half.shape[0] and same_geometry[i + 1])
         kmax2 = maxk2[i]
         # pass 1: gathers
         for s in range(nsets):
@@ -594,8 +603,8 @@ def metacal_spectra(grids, sets, geometry, drawing, out, bad):
             # the row ranges inside the PSF maxk circle, |J^-T M^T k| <= maxk, for both
             # passes (pass 2 reads these, so both see the same end points)
             _circle_rows(jinv_t[i], set_mt[i, s], kmax2, dk_out, h, hmax, rlo[s], rhi[s])
-            # off-lattice noise path: ratio tables of whole rows (a range from the maxk
-            # circle measured slower: the row loops vectorise from column 0)
+            # off-lattice noise path: ratio tables of whole rows (restricted to the maxk
+            # circle like the weights, it measured slower: 0.018 ms/object)
             if new_weights and has_noise and set_noise_out[s] >= 0 and not fused[i]:
                 for iy in range(hmax - h, hmax + h + 1):
                     ky = (iy - hmax) * dk_out
@@ -621,18 +630,21 @@ def metacal_spectra(grids, sets, geometry, drawing, out, bad):
                           vals[s])
                 continue
             for iy in range(hmax - h, hmax + h + 1):
-                if new_weights:
-                    ky = (iy - hmax) * dk_out
-                    _row_weights(ma, mb, ky, h, dk_out, inv_d, coeffs, np.int32(ox),
-                                 rx0[s, iy], rfrac, rwx[s, iy])
-                    _row_weights(mc, md, ky, h, dk_out, inv_d, coeffs, np.int32(oy),
-                                 ry0[s, iy], rfrac, rwy[s, iy])
                 # only the points inside the maxk are read, unless the lattice noise
                 # path reads this set at rotated points
                 lo, hi = (0, h) if fused[i] else (rlo[s, iy], rhi[s, iy])
+                if new_weights:
+                    wlo, whi = (0, h) if whole_rows else (lo, hi)
+                    ky = (iy - hmax) * dk_out
+                    _row_weights(ma, mb, ky, wlo, whi, dk_out, inv_d, coeffs, np.int32(ox),
+                                 rx0[s, iy], rfrac, rwx[s, iy])
+                    _row_weights(mc, md, ky, wlo, whi, dk_out, inv_d, coeffs, np.int32(oy),
+                                 ry0[s, iy], rfrac, rwy[s, iy])
+                wx_row, wy_row, v_row = rwx[s, iy], rwy[s, iy], vals[s, iy]
+                x0_row, y0_row = rx0[s, iy], ry0[s, iy]
                 for ix in range(lo, hi + 1):
-                    _gather8(gflat, grs, ry0[s, iy, ix], rx0[s, iy, ix], rwx[s, iy], rwy[s, iy],
-                             ix, vals[s, iy, ix])
+                    u = np.uint64(ix)
+                    _gather8(gflat, grs, y0_row[u], x0_row[u], wx_row, wy_row, u, v_row[u])
         # pass 2: deconvolve, reconvolve, centre, accumulate
         for s in range(nsets):
             ti = set_img_out[s]
@@ -861,10 +873,10 @@ def _gather_psf(g, y0, x0, wxt, wyt, ix):
         s0 = s1 = np.float32(0.0)
         yy = np.uint64(y0) + np.uint64(r)
         for c in range(w):
-            wc = wxt[c, ix]
+            wc = wxt[np.uint64(c), ix]
             s0 += wc * g[yy, b + np.uint64(2 * c)]
             s1 += wc * g[yy, b + np.uint64(2 * c + 1)]
-        wr = wyt[r, ix]
+        wr = wyt[np.uint64(r), ix]
         a0 += wr * s0
         a1 += wr * s1
     return complex(a0, a1)
