@@ -12,7 +12,7 @@ import numpy as np
 import pyarrow as pa
 
 from mcalflow import flags as F
-from mcalflow.config import TYPE_SHEARS, TYPES, MetacalConfig
+from mcalflow.config import TYPES, MetacalConfig
 from mcalflow.measure.dispatch import run_estimator
 from mcalflow.measure.result import as_dict, new_result
 from mcalflow.metacal import MetacalImages, get_metacal
@@ -44,34 +44,26 @@ def measure_batch(batch: StampBatch, config: MetacalConfig | None = None) -> pa.
 def measure_types(batch: StampBatch, mcal: MetacalImages, config: MetacalConfig) -> dict:
     """Estimator results for every type of ``config.types``: ``{type: result dict}``.
 
-    ``noshear`` is measured first and the sheared types start from its result
-    (:func:`sheared_start`), the second of a pair (1m, 2m) from the extrapolation through
-    noshear and the first (:func:`mirrored_start`): an iterative estimator then only has
-    the step-sized difference to iterate away, to the same fixed point (``am``: ~9.3
-    iterations instead of ~12.3 at S/N 20-50 for 1p, 2p; it converges linearly, so
-    starting closer saves only a few).
+    Every type is measured from the estimator's own start, the same function of its
+    image alone. Metacalibration's selection response needs exactly that: a sheared
+    image must be measured as a real image with that shear would be. Starting the
+    sheared types from noshear's result (:func:`sheared_start`, :func:`mirrored_start`)
+    reaches the same fixed point where ``am`` converges cleanly, but at low S/N it
+    changes which sheared types fail or where they converge (S/N 7-10: 19 sheared-type
+    flags of 744 objects differ), and with it the selection. In the 4e6-object validation m at
+    S/N > 7 moved from +1.3e-3 +/- 1.9e-3 (cold starts) to +6.1e-3 +/- 1.8e-3 (warm
+    starts), so the warm start is not used (docs/validation.md, session 14).
     """
     k = mcal.kernels
     todo = np.flatnonzero(mcal.flags == 0)
     jac, row0, col0 = batch.jacobian[todo], batch.row0[todo], batch.col0[todo]
     kmom = (k.Irr[todo], k.Irc[todo], k.Icc[todo])
     out = {}
-    done: dict[tuple[float, float], dict] = {}  # results by applied shear
     for t in sorted(config.types, key=lambda name: name != "noshear"):
         res = _empty(len(batch))
         if len(todo):
-            start = None
-            g = tuple(config.step * s for s in TYPE_SHEARS[t])
-            noshear = done.get((0.0, 0.0))
-            if noshear is not None and g != (0.0, 0.0):
-                start = sheared_start(noshear, g, jac, row0, col0, kmom)
-                opposite = done.get((-g[0] + 0.0, -g[1] + 0.0))
-                if opposite is not None:
-                    start = mirrored_start(noshear, opposite, start)
             sub = run_estimator(config.estimator, mcal.image(t)[todo], mcal.weight[todo],
-                                jac, row0, col0, kmom, wmom_fwhm=config.wmom_fwhm,
-                                start=start)
-            done[g] = sub
+                                jac, row0, col0, kmom, wmom_fwhm=config.wmom_fwhm)
             for key in res:
                 res[key][todo] = sub[key]
         res["T_ratio"] = res["T"] / k.T

@@ -9,4 +9,5 @@ s), so that the driver of a run stamps and checks catalog parts without loading 
 #: estimators, flags, defaults): it is part of every catalog part's identity and of
 #: ``run.json``, so a run is never resumed, or summarized, with parts measured by two
 #: versions.
-NUMERICS_VERSION = 9  # 6 was a reverted degree-7 kernel (0f74439): not reused
+NUMERICS_VERSION = 10  # 6 was a reverted degree-7 kernel (0f74439): not reused; 10: cold
+# starts for the sheared types again (the warm start biased the selection at low S/N)
