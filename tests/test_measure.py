@@ -504,38 +504,3 @@ def test_weighted_sums_box_equals_direct_sum(e):
     want = np.array([k.sum(), (k * u).sum(), (k * v).sum(), (k * u * u).sum(),
                      (k * u * v).sum(), (k * v * v).sum()])
     np.testing.assert_allclose(got, want, rtol=1e-10, atol=1e-12 * abs(want[0]))
-
-
-def test_mirrored_start_same_fixed_point_fewer_iterations():
-    # 1m starts from the extrapolation through noshear and 1p (2 noshear - 1p): the same
-    # fixed point as any start, in fewer iterations than starting from noshear's weight
-    from mcalflow.measurement import mirrored_start
-
-    rng = np.random.default_rng(12)
-    psf = galsim.Moffat(beta=2.5, fwhm=0.9)
-    n = 12
-    ims = {g: [] for g in (0.0, 0.01, -0.01)}
-    for _ in range(n):
-        gal = galsim.Exponential(half_light_radius=rng.uniform(0.3, 0.8), flux=1.0)
-        gal = gal.shear(g1=rng.uniform(-0.3, 0.3), g2=rng.uniform(-0.3, 0.3))
-        amp = rng.uniform(150, 600)
-        noise = rng.normal(size=(48, 48))
-        for g, out in ims.items():
-            obj = galsim.Convolve(gal.shear(g1=g, g2=-g), psf)
-            out.append(obj.drawImage(nx=48, ny=48, scale=SCALE).array * amp + noise)
-    ims = {g: np.array(v) for g, v in ims.items()}
-    w = np.ones_like(ims[0.0])
-    r0 = np.full(n, 23.5)
-    base = admom(ims[0.0], w, J_PLAIN, r0, r0)
-    plus = admom(ims[0.01], w, J_PLAIN, r0, r0, start=base)
-    near = admom(ims[-0.01], w, J_PLAIN, r0, r0, start=base, return_niter=True)
-    start = mirrored_start(base, plus, base)
-    mirrored = admom(ims[-0.01], w, J_PLAIN, r0, r0, start=start, return_niter=True)
-    assert np.all(near["flags"] == 0) and np.all(mirrored["flags"] == 0)
-    for key in ("e1", "e2", "T", "row", "col", "flux", "s2n"):
-        np.testing.assert_allclose(mirrored[key], near[key], rtol=1e-8, atol=1e-8)
-    assert mirrored["niter"].mean() < near["niter"].mean() - 1.0
-    # a flagged partner: that object keeps the given start, bit for bit
-    plus["flags"][0] = F.MAXIT
-    kept = mirrored_start(base, plus, base)
-    assert all(kept[k][0] == base[k][0] for k in ("Irr", "Irc", "Icc", "row", "col"))

@@ -47,12 +47,13 @@ def measure_types(batch: StampBatch, mcal: MetacalImages, config: MetacalConfig)
     Every type is measured from the estimator's own start, the same function of its
     image alone. Metacalibration's selection response needs exactly that: a sheared
     image must be measured as a real image with that shear would be. Starting the
-    sheared types from noshear's result (:func:`sheared_start`, :func:`mirrored_start`)
-    reaches the same fixed point where ``am`` converges cleanly, but at low S/N it
-    changes which sheared types fail or where they converge (S/N 7-10: 19 sheared-type
-    flags of 744 objects differ), and with it the selection. In the 4e6-object validation m at
-    S/N > 7 moved from +1.3e-3 +/- 1.9e-3 (cold starts) to +6.1e-3 +/- 1.8e-3 (warm
-    starts), so the warm start is not used (docs/validation.md, session 14).
+    sheared types from noshear's result (its weight mapped by the applied shear, as
+    NUMERICS_VERSION 2-9 did) reaches the same fixed point where ``am`` converges
+    cleanly, but at low S/N it changes which sheared types fail or where they converge
+    (S/N 7-10: 19 sheared-type flags of 744 objects differ), and with it the selection.
+    In the 4e6-object validation m at S/N > 7 moved from +1.3e-3 +/- 1.9e-3 (cold
+    starts) to +6.1e-3 +/- 1.8e-3 (warm starts), so the warm start is not used
+    (docs/validation.md, session 14).
     """
     k = mcal.kernels
     todo = np.flatnonzero(mcal.flags == 0)
@@ -69,77 +70,6 @@ def measure_types(batch: StampBatch, mcal: MetacalImages, config: MetacalConfig)
         res["T_ratio"] = res["T"] / k.T
         out[t] = res
     return {t: out[t] for t in config.types}
-
-
-def sheared_start(
-    res: dict[str, np.ndarray],
-    shear: tuple[float, float],
-    jacobian: np.ndarray,
-    row0: np.ndarray,
-    col0: np.ndarray,
-    kernel_moments: tuple[np.ndarray, np.ndarray, np.ndarray],
-) -> dict[str, np.ndarray]:
-    """Where a result on the ``noshear`` image should move on the image of a type.
-
-    The metacal image of shear ``g`` is the deconvolved object sheared about
-    ``(row0, col0)`` in the sky frame, reconvolved by the same kernel: only the object's
-    part of the moments shears, ``M' = S (M - K) S^T + K`` (``S`` GalSim's shear matrix,
-    ``K`` the kernel's Gaussian moments), and the centre's offset maps by ``S``. For
-    ``am`` this saves ~0.6 iteration over starting from ``res`` unchanged.
-
-    Parameters
-    ----------
-    res : dict of ndarray (N,)
-        ``Irr, Irc, Icc, row, col, flags`` of the noshear measurement.
-    shear : (float, float)
-        The type's applied shear (g1, g2).
-    jacobian : ndarray (N, 2, 2)
-    row0, col0 : ndarray (N,)
-        The centres the shears are applied about.
-    kernel_moments : tuple of ndarray (N,)
-        ``(Irr, Irc, Icc)`` of the kernel's Gaussian fit.
-
-    Returns
-    -------
-    dict of ndarray (N,)
-        ``Irr, Irc, Icc, row, col, flags`` (``flags`` those of ``res``: a flagged object
-        gets no start).
-    """
-    g1, g2 = shear
-    S = np.array([[1 + g1, g2], [g2, 1 - g1]]) / np.sqrt(1 - g1 * g1 - g2 * g2)
-    Kr, Kc, Kx = kernel_moments  # Irr = <vv>, Irc = <uv>, Icc = <uu>
-    M = np.empty((len(row0), 2, 2))  # world covariance [[uu, uv], [uv, vv]] minus the kernel
-    M[:, 0, 0] = res["Icc"] - Kx
-    M[:, 0, 1] = M[:, 1, 0] = res["Irc"] - Kc
-    M[:, 1, 1] = res["Irr"] - Kr
-    M = S @ M @ S.T
-    # the centre's pixel offset d -> J^-1 S J d (J maps pixel offsets to the sky); by
-    # hand, as a singular J must give a NaN start (no start), not raise
-    d = np.stack([res["row"] - row0, res["col"] - col0], axis=1)
-    w = np.einsum("nij,nj->ni", jacobian, d) @ S.T
-    j00, j01, j10, j11 = (jacobian[:, i, j] for i in (0, 1) for j in (0, 1))
-    with np.errstate(divide="ignore", invalid="ignore"):
-        det = j00 * j11 - j01 * j10
-        dr = (j11 * w[:, 0] - j01 * w[:, 1]) / det
-        dc = (-j10 * w[:, 0] + j00 * w[:, 1]) / det
-    return {"Irr": M[:, 1, 1] + Kr, "Irc": M[:, 0, 1] + Kc, "Icc": M[:, 0, 0] + Kx,
-            "row": row0 + dr, "col": col0 + dc, "flags": res["flags"]}
-
-
-def mirrored_start(noshear: dict[str, np.ndarray], opposite: dict[str, np.ndarray],
-                   start: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
-    """The start of a type whose opposite shear is measured (1m after 1p): ``2 noshear -
-    opposite``, the linear extrapolation through both results, which already holds the
-    object's own response (~1.5 fewer ``am`` iterations than :func:`sheared_start`).
-
-    Objects where either result is flagged keep ``start``; a start that is not a valid
-    weight (not positive definite, too far) is the estimator's to refuse, as any start.
-    """
-    ok = (noshear["flags"] == 0) & (opposite["flags"] == 0)
-    out = dict(start)
-    for key in ("Irr", "Irc", "Icc", "row", "col"):
-        out[key] = np.where(ok, 2.0 * noshear[key] - opposite[key], start[key])
-    return out
 
 
 def build_table(batch: StampBatch, mcal: MetacalImages, config: MetacalConfig) -> pa.Table:
