@@ -18,6 +18,7 @@ import importlib.util
 import re
 import shutil
 import subprocess
+import warnings
 from pathlib import Path
 
 import dask
@@ -464,8 +465,12 @@ def test_pem_text_in_the_environment_is_a_tls_configuration():
                        ("SCHEDULER__CERT", temporary.tls_scheduler_cert),
                        ("SCHEDULER__KEY", temporary.tls_scheduler_key)):
         env[f"DASK_DISTRIBUTED__COMM__TLS__{var}"] = value
-    merged = dask.config.update(copy.deepcopy(dask.config.config),
-                                dask.config.collect_env(env))
+    with warnings.catch_warnings():
+        # Dask reads each value with ast.literal_eval first; random PEM text containing
+        # e.g. "9a" makes the compiler warn before Dask falls back to the string
+        warnings.simplefilter("ignore", SyntaxWarning)
+        merged = dask.config.update(copy.deepcopy(dask.config.config),
+                                    dask.config.collect_env(env))
     with dask.config.set(merged):
         security = Security()
         assert security.require_encryption

@@ -417,8 +417,9 @@ def test_converged_results_do_not_depend_on_the_start():
 
 
 def test_admom_warm_start_same_fixed_point_fewer_iterations():
-    # metacal's sheared types start from noshear's converged weight: the same objects
-    # sheared by 1% (same noise) must reach the cold start's moments, in fewer iterations
+    # admom's start option: the same objects sheared by 1% (same noise), started from
+    # the unsheared objects' moments, reach the cold start's moments in fewer iterations
+    # (metacal does not use it: see test_each_metacal_type_is_measured_from_its_own_image_alone)
     rng = np.random.default_rng(11)
     psf = galsim.Moffat(beta=2.5, fwhm=0.9)
     n = 12
@@ -504,3 +505,26 @@ def test_weighted_sums_box_equals_direct_sum(e):
     want = np.array([k.sum(), (k * u).sum(), (k * v).sum(), (k * u * u).sum(),
                      (k * u * v).sum(), (k * v * v).sum()])
     np.testing.assert_allclose(got, want, rtol=1e-10, atol=1e-12 * abs(want[0]))
+
+
+@pytest.mark.parametrize("estimator", ["am", "gauss"])
+def test_each_metacal_type_is_measured_from_its_own_image_alone(estimator):
+    # the selection response needs every sheared image measured as a real image with
+    # that shear would be: a type's result may not depend on which other types were
+    # measured with it (a start taken from noshear's result did, at low S/N)
+    from mcalflow.config import TYPES, MetacalConfig
+    from mcalflow.measurement import measure_types
+    from mcalflow.metacal import get_metacal
+    from mcalflow.testing import exponential_batch
+
+    batch = exponential_batch(160, (0.02, 0.0), noise=25.0, seed=17, ring=False)
+    cfg = MetacalConfig(estimator=estimator)
+    mcal = get_metacal(batch, cfg)
+    together = measure_types(batch, mcal, cfg)
+    s2n = together["noshear"]["s2n"]
+    assert np.mean(s2n < 10) > 0.5  # the regime where iterative estimators fail or wander
+    for t in TYPES[::-1]:  # alone, and noshear last
+        alone = measure_types(batch, mcal, MetacalConfig(estimator=estimator, types=(t,)))
+        for key, values in together[t].items():
+            np.testing.assert_array_equal(alone[t][key], values, err_msg=f"{t} {key}")
+    assert any(np.any(together[t]["flags"] != 0) for t in TYPES)  # failures were compared
