@@ -60,7 +60,7 @@ def measure_types(batch: StampBatch, mcal: MetacalImages, config: MetacalConfig)
     jac, row0, col0 = batch.jacobian[todo], batch.row0[todo], batch.col0[todo]
     kmom = (k.Irr[todo], k.Irc[todo], k.Icc[todo])
     out = {}
-    for t in sorted(config.types, key=lambda name: name != "noshear"):
+    for t in config.types:
         res = _empty(len(batch))
         if len(todo):
             sub = run_estimator(config.estimator, mcal.image(t)[todo], mcal.weight[todo],
@@ -69,7 +69,7 @@ def measure_types(batch: StampBatch, mcal: MetacalImages, config: MetacalConfig)
                 res[key][todo] = sub[key]
         res["T_ratio"] = res["T"] / k.T
         out[t] = res
-    return {t: out[t] for t in config.types}
+    return out
 
 
 def build_table(batch: StampBatch, mcal: MetacalImages, config: MetacalConfig) -> pa.Table:
