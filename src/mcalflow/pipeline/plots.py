@@ -13,7 +13,7 @@ import textwrap
 
 import numpy as np
 from matplotlib.figure import Figure
-from matplotlib.ticker import LogLocator, NullFormatter, StrMethodFormatter
+from matplotlib.ticker import LogLocator, MaxNLocator, NullFormatter, StrMethodFormatter
 
 from mcalflow.stats.bias import paired_mc
 from mcalflow.stats.report import RunReport
@@ -41,7 +41,7 @@ def plot_run(out: str, sums: ShearSums, report: RunReport, shear=None) -> str:
     # characters): a layout engine ("tight") measures every text with an extra draw
     # (the figure took 0.5 s with it, 0.27 s without)
     axes = fig.subplots(1, 3, width_ratios=(1, 1, 1.2),
-                        gridspec_kw=dict(left=0.045, right=0.99, bottom=0.12, top=0.92,
+                        gridspec_kw=dict(left=0.06, right=0.99, bottom=0.12, top=0.92,
                                          wspace=0.36))
 
     edges, counts = report.histogram("s2n")
@@ -84,6 +84,8 @@ def plot_run(out: str, sums: ShearSums, report: RunReport, shear=None) -> str:
                         xerr=est[f"{comp}_err"].to_numpy(), fmt="o", label=comp)
         ax.axvline(0, color="k", lw=0.8)
         ax.set(xlabel="calibrated shear (jackknife errors)", title="shear per cut")
+    # at most 5 intervals: the default's ~9 ticks of 0.0025 overlapped in this panel
+    ax.xaxis.set_major_locator(MaxNLocator(nbins=5))
     ax.set_yticks(y, [textwrap.fill(c, 22) for c in cuts], fontsize=7)
     ax.set_ylim(-0.6, len(cuts) - 0.4)
     ax.legend()
