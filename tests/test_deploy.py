@@ -466,8 +466,9 @@ def test_pem_text_in_the_environment_is_a_tls_configuration():
                        ("SCHEDULER__KEY", temporary.tls_scheduler_key)):
         env[f"DASK_DISTRIBUTED__COMM__TLS__{var}"] = value
     with warnings.catch_warnings():
-        # Dask reads each value with ast.literal_eval first; random PEM text containing
-        # e.g. "9a" makes the compiler warn before Dask falls back to the string
+        # Dask reads each value with ast.literal_eval first; random base64 containing a
+        # digit followed by a keyword ("1in", "9and") makes the compiler warn before Dask
+        # falls back to the string
         warnings.simplefilter("ignore", SyntaxWarning)
         merged = dask.config.update(copy.deepcopy(dask.config.config),
                                     dask.config.collect_env(env))
